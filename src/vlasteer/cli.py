@@ -1,0 +1,53 @@
+"""The one console entry point: ``vlasteer <command> [options]``.
+
+Each command is a ``main(argv)`` in the module that owns it; this file only dispatches, so that
+``vlasteer --help`` stays fast (no torch import) and every command can also be run as a function.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+from collections.abc import Sequence
+
+from vlasteer.errors import VlasteerError
+from vlasteer.errors import check_name
+
+# command -> (module with main(argv), one-line summary)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "demo": ("vlasteer.demo", "run the method end to end on the built-in tabletop and write a report"),
+    "render": ("vlasteer.envs.tabletop.render_sheet", "write a picture of every task and condition"),
+}
+
+
+def _usage() -> str:
+    width = max(map(len, COMMANDS))
+    lines = ["usage: vlasteer <command> [options]   (vlasteer <command> --help for its options)", "", "commands:"]
+    lines += [f"  {name:<{width}}  {summary}" for name, (_, summary) in COMMANDS.items()]
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(_usage())
+        return 0
+    if argv[0] == "--version":
+        from vlasteer import __version__
+
+        print(__version__)
+        return 0
+    try:
+        name = check_name("command", argv[0], COMMANDS)
+        module = importlib.import_module(COMMANDS[name][0])
+        return int(module.main(argv[1:]) or 0)
+    except VlasteerError as err:
+        print(f"vlasteer: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("vlasteer: interrupted; finished work is kept, run the same command again to resume.", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Environment backends for the ``vlasteer.environment`` seam: the built-in tabletop, and LIBERO."""
