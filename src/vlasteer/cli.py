@@ -22,7 +22,11 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 def _usage() -> str:
     width = max(map(len, COMMANDS))
-    lines = ["usage: vlasteer <command> [options]   (vlasteer <command> --help for its options)", "", "commands:"]
+    lines = [
+        "usage: vlasteer <command> [options]   (vlasteer <command> --help for its options)",
+        "",
+        "commands:",
+    ]
     lines += [f"  {name:<{width}}  {summary}" for name, (_, summary) in COMMANDS.items()]
     return "\n".join(lines)
 
@@ -45,7 +49,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"vlasteer: error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("vlasteer: interrupted; finished work is kept, run the same command again to resume.", file=sys.stderr)
+        print(
+            "vlasteer: interrupted; finished work is kept, run the same command again to resume.",
+            file=sys.stderr,
+        )
         return 130
 
 
