@@ -17,6 +17,17 @@ from vlasteer.errors import check_name
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("vlasteer.demo", "run the method end to end on the built-in tabletop and write a report"),
     "render": ("vlasteer.envs.tabletop.render_sheet", "write a picture of every task and condition"),
+    "serve-vla": (
+        "vlasteer.serve_vla",
+        "serve the built-in VLA (or any VLA) over the openpi websocket protocol",
+    ),
+    "train-vla": ("vlasteer.vlas.builtin.train", "behaviour-clone the built-in VLA on scripted-expert demos"),
+    "probe-vla": (
+        "vlasteer.vlas.builtin.probe",
+        "measure the built-in VLA per task under prompts and scenes",
+    ),
+    "sft": ("vlasteer.sft", "narrated fine-tuning: train the language feedback policy on D_nar"),
+    "export-lerobot": ("vlasteer.lerobot_export", "export successful stored episodes as a LeRobot v2.1 dataset"),
 }
 
 

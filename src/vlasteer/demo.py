@@ -1,0 +1,126 @@
+"""``vlasteer demo``: for now, the scripted expert on every tabletop task, with videos.
+
+    vlasteer demo                                  # runs/demo: expert_success.json, videos/*.mp4
+    vlasteer demo --episodes 20 --condition viewpoint --out runs/demo_vp
+
+Prints the expert's success rate per task (with its standard error) and writes one video per task
+(agent and wrist views side by side). Later issues grow this command into the full pipeline.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from vlasteer.config import parse
+from vlasteer.config import write_json
+from vlasteer.environment import EpisodeSpec
+from vlasteer.envs.tabletop.conditions import get_condition
+from vlasteer.envs.tabletop.env import TabletopConfig
+from vlasteer.envs.tabletop.env import TabletopEnv
+from vlasteer.envs.tabletop.expert import ScriptedExpert
+from vlasteer.envs.tabletop.tasks import TASKS
+from vlasteer.envs.tabletop.tasks import get_task
+from vlasteer.envs.tabletop.video import save_video
+from vlasteer.envs.tabletop.video import tile
+from vlasteer.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    out: Path = Path("runs/demo")
+    """Run directory (expert_success.json, videos/)."""
+    episodes: int = 10
+    """Episodes per task."""
+    condition: str = "nominal"
+    """Visual condition of every episode."""
+    noise: float = 0.3
+    """Scripted expert's velocity noise."""
+    seed: int = 0
+    """First episode seed; episode j of a task uses seed + j."""
+    videos: bool = True
+    """Write one video per task (its first episode)."""
+    video_format: str = "mp4"
+    """mp4 or gif."""
+    tasks: tuple[str, ...] = ()
+    """Tasks to run (empty: every task)."""
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1:
+            raise ConfigError(f"episodes must be >= 1, got {self.episodes}")
+        if self.video_format not in ("mp4", "gif"):
+            raise ConfigError(f"video_format must be 'mp4' or 'gif', got {self.video_format!r}")
+        get_condition(self.condition)
+        for name in self.tasks:
+            get_task(name)
+
+
+def run_expert_demo(config: DemoConfig) -> dict:
+    from tqdm.auto import tqdm
+
+    names = list(config.tasks) or list(TASKS)
+    n = config.episodes
+    specs = [
+        EpisodeSpec(task=t, condition=config.condition, seed=config.seed + j) for t in names for j in range(n)
+    ]
+    env = TabletopEnv(len(specs), TabletopConfig())
+    env.reset(specs)
+    expert = ScriptedExpert(noise=config.noise, seed=config.seed)
+    recorded = [i * n for i in range(len(names))] if config.videos else []
+    frames: list[np.ndarray] = []
+    steps = int(env.max_steps.max())
+    for _ in tqdm(range(steps), desc="expert demo", unit="step"):
+        if recorded:
+            obs = env.observe(recorded)
+            frames.append(tile(obs["agent_image"], obs["wrist_image"]))
+        result = env.step(expert.act(env))
+        if result.done.all():
+            break
+    success = env.success().reshape(len(names), n)
+    length = env.t.reshape(len(names), n)
+    per_task = {}
+    for k, name in enumerate(names):
+        rate = float(success[k].mean())
+        per_task[name] = {
+            "split": TASKS[name].split,
+            "success_rate": rate,
+            "stderr": float(np.sqrt(rate * (1 - rate) / n)),
+            "episodes": n,
+            "mean_steps": float(length[k].mean()),
+            "max_steps": int(env.max_steps[k * n]),
+        }
+    out = Path(config.out)
+    videos = {}
+    if recorded:
+        clip = np.stack(frames, 1)  # (tasks, T, H, W, 3)
+        for k, name in enumerate(names):
+            T = int(length[k, 0]) + 1
+            path = out / "videos" / f"{name}.{config.video_format}"
+            videos[name] = str(save_video(clip[k, :T], path, fps=20, scale=3))
+    report = {
+        "config": config,
+        "overall_success_rate": float(success.mean()),
+        "per_task": per_task,
+        "videos": videos,
+    }
+    write_json(out / "expert_success.json", report)
+    return report
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    config = parse(DemoConfig, argv, prog="vlasteer demo", description=__doc__.split("\n\n")[0])
+    report = run_expert_demo(config)
+    print(f"\nScripted expert (noise {config.noise}) on the tabletop, condition {config.condition!r}:")
+    print(f"{'task':<20} {'split':<8} {'success':>14} {'steps':>7}")
+    for name, r in report["per_task"].items():
+        print(
+            f"{name:<20} {r['split']:<8} {r['success_rate']:>8.2f} ± {r['stderr']:.2f} "
+            f"{r['mean_steps']:>7.0f}"
+        )
+    print(
+        f"overall {report['overall_success_rate']:.3f}; results in {Path(config.out) / 'expert_success.json'}"
+    )
+    return 0
