@@ -1,0 +1,436 @@
+"""The executor seam: map rollout jobs to workers and return their results. One API, three backends.
+
+A ``Job`` names everything a worker needs to roll out a list of episodes: picklable zero-argument
+factories for the environment, the VLA and the language source (``functools.partial`` of a class
+or function, or a config object with ``__call__``), the specs and the rollout config. A VLA factory
+can be a client of a remote VLA server (``functools.partial(vlasteer.vlas.openpi.connect, URL,
+"tabletop")``), so many CPU env workers share one GPU server.
+
+- ``InProcessExecutor``: runs jobs one after another in this process (batched envs; the default).
+- ``ProcessPoolExecutor``: a local pool of ``spawn``-ed processes (``concurrent.futures``).
+- ``RayExecutor``: Ray tasks, on a cluster (``address="ray://head:10001"`` or ``"auto"``) or a local
+  Ray started on demand.
+
+Results are order-independent: every episode's initial state and VLA noise come from its spec and
+replan index (see ``vlasteer.rollout``), so the same jobs give the same results on every backend.
+Workers keep each env and VLA they build (keyed by the pickled factory), so a VLA checkpoint is
+loaded once per worker, not once per job.
+
+``run_jobs`` adds packing and the episode store: it skips episodes already stored, packs the
+episodes of jobs that share an env, a VLA and a rollout config into units (so 16 search candidates of
+25 rollouts fill one batch of 64 slots, each episode with its own job's source), and appends each
+unit's results as it comes back, so a killed driver resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pickle
+from collections.abc import Callable
+from collections.abc import Iterator
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+from typing import Protocol
+from typing import runtime_checkable
+
+from vlasteer.environment import EpisodeSpec
+from vlasteer.environment import VecEnv
+from vlasteer.errors import ConfigError
+from vlasteer.language_sources import LanguageSource
+from vlasteer.rollout import EpisodeResult
+from vlasteer.rollout import RolloutConfig
+from vlasteer.rollout import run_episodes
+from vlasteer.vla import VLA
+
+
+@dataclass(frozen=True)
+class Job:
+    """A list of episodes rolled out with one env, one VLA and one language source."""
+
+    name: str
+    """Names the job in the episode store (keys are hashes of name + spec): keep it stable across reruns."""
+    env: Callable[[], VecEnv]
+    """Picklable factory of the vectorised env (its ``num_envs`` is the batch size B)."""
+    vla: Callable[[], VLA]
+    """Picklable factory of the VLA, in-process or a client of a VLA server."""
+    source: Callable[[], LanguageSource | list[LanguageSource]]
+    """Picklable factory of the language source (or of one source per spec); a fresh one per run."""
+    specs: tuple[EpisodeSpec, ...]
+    rollout: RolloutConfig = dataclasses.field(default_factory=lambda: RolloutConfig(progress=False))
+    """Rollout options (h, limits, retries, recording); workers never draw progress bars."""
+    meta: dict[str, Any] = dataclasses.field(default_factory=dict)
+    """Stored with every episode (source name, candidate id, ...)."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "specs", tuple(self.specs))
+        for field in ("env", "vla", "source"):
+            if not callable(getattr(self, field)):
+                raise ConfigError(
+                    f"Job.{field} must be a zero-argument factory (e.g. functools.partial), got {getattr(self, field)!r}"
+                )
+
+
+@runtime_checkable
+class Executor(Protocol):
+    def map(self, jobs: Sequence[Job]) -> list[list[EpisodeResult]]:
+        """Run every job; ``result[j][i]`` is the episode of ``jobs[j].specs[i]``."""
+        ...
+
+    def imap(self, jobs: Sequence[Job]) -> Iterator[tuple[int, list[EpisodeResult]]]:
+        """Yield ``(job index, results)`` as jobs finish, in any order."""
+        ...
+
+
+# -- the worker side -------------------------------------------------------------------------------
+
+_CACHE: dict[Any, tuple[Callable[[], Any], Any]] = {}
+_CACHE_LIMIT = 8
+
+
+def _cached(factory: Callable[[], Any]) -> Any:
+    """The object ``factory`` built before in this process, or a new one (a VLA loads once per worker)."""
+    try:
+        key: Any = pickle.dumps(factory)
+    except Exception:  # an unpicklable factory (a lambda) can only run in-process: key it by identity
+        key = ("id", id(factory))  # the cache holds the factory, so its id is not reused
+    if key not in _CACHE:
+        if len(_CACHE) >= _CACHE_LIMIT:
+            _CACHE.pop(next(iter(_CACHE)))
+        _CACHE[key] = (factory, factory())
+    return _CACHE[key][1]
+
+
+def run_job(job: Job) -> list[EpisodeResult]:
+    """Roll out one job in this process (what every backend's workers run)."""
+    env = _cached(job.env)
+    vla = _cached(job.vla)
+    # the driver draws the one progress bar (run_jobs); workers stay quiet
+    config = dataclasses.replace(job.rollout, progress=False)
+    return run_episodes(env, vla, job.source(), list(job.specs), config=config)
+
+
+def _run_indexed(index: int, job: Job) -> tuple[int, list[EpisodeResult]]:
+    return index, run_job(job)
+
+
+def failed_results(job: Job, cause: str, attempts: int) -> list[EpisodeResult]:
+    """The job's episodes recorded as infrastructure errors (the worker running them died)."""
+    return [
+        EpisodeResult(
+            index=i, spec=spec, instruction="", success=False, length=0, prompts=[], vla_ms=[], lfp_ms=[],
+            env_ms=[], error=cause, attempts=attempts, faults=[cause] * attempts,
+        )
+        for i, spec in enumerate(job.specs)
+    ]  # fmt: skip
+
+
+def _collect(pairs: Iterator[tuple[int, list[EpisodeResult]]], n: int) -> list[list[EpisodeResult]]:
+    out: list[list[EpisodeResult] | None] = [None] * n
+    for i, results in pairs:
+        out[i] = results
+    return out  # type: ignore[return-value]
+
+
+# -- backends --------------------------------------------------------------------------------------
+
+
+class InProcessExecutor:
+    """Runs jobs in order, in this process."""
+
+    def imap(self, jobs: Sequence[Job]) -> Iterator[tuple[int, list[EpisodeResult]]]:
+        for i, job in enumerate(jobs):
+            yield i, run_job(job)
+
+    def map(self, jobs: Sequence[Job]) -> list[list[EpisodeResult]]:
+        return _collect(self.imap(jobs), len(jobs))
+
+
+class ProcessPoolExecutor:
+    """A pool of ``max_workers`` spawned processes; each keeps its envs and VLAs between jobs."""
+
+    def __init__(self, max_workers: int = 2, max_job_attempts: int = 3) -> None:
+        """``max_job_attempts``: runs of a job whose worker process dies before its episodes are reported as errors."""
+        if max_workers < 1:
+            raise ConfigError(f"max_workers must be >= 1, got {max_workers}")
+        if max_job_attempts < 1:
+            raise ConfigError(f"max_job_attempts must be >= 1, got {max_job_attempts}")
+        self.max_workers = max_workers
+        self.max_job_attempts = max_job_attempts
+        self._pool = None
+
+    def _get_pool(self):
+        import concurrent.futures
+        import multiprocessing
+
+        if self._pool is None:
+            # spawn, not fork: torch and threads do not survive a fork
+            self._pool = concurrent.futures.ProcessPoolExecutor(
+                self.max_workers, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_init
+            )
+        return self._pool
+
+    def imap(self, jobs: Sequence[Job]) -> Iterator[tuple[int, list[EpisodeResult]]]:
+        import concurrent.futures
+        from concurrent.futures.process import BrokenProcessPool
+
+        tries = [0] * len(jobs)
+        pending = {self._get_pool().submit(_run_indexed, i, job): i for i, job in enumerate(jobs)}
+        try:
+            while pending:
+                done, _ = concurrent.futures.wait(pending, return_when=concurrent.futures.FIRST_COMPLETED)
+                for fut in done:
+                    i = pending.pop(fut)
+                    try:
+                        result = fut.result()
+                    except BrokenProcessPool as err:
+                        # A worker died (a simulator segfault, the OOM killer): an infrastructure fault.
+                        # Every job in flight fails with it; each is retried on a fresh pool.
+                        self._pool = None
+                        tries[i] += 1
+                        if tries[i] < self.max_job_attempts:
+                            pending[self._get_pool().submit(_run_indexed, i, jobs[i])] = i
+                        else:
+                            yield i, failed_results(jobs[i], f"worker process died: {err}", tries[i])
+                        continue
+                    yield result
+        finally:
+            for fut in pending:
+                fut.cancel()
+
+    def map(self, jobs: Sequence[Job]) -> list[list[EpisodeResult]]:
+        return _collect(self.imap(jobs), len(jobs))
+
+    def shutdown(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(cancel_futures=True)
+            self._pool = None
+
+    def __enter__(self) -> ProcessPoolExecutor:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.shutdown()
+
+
+def _worker_init() -> None:
+    # Workers share the machine's cores: one BLAS/torch thread each. Set before torch is imported (by a
+    # VLA factory), which reads it then; importing torch here would slow every worker's start.
+    import os
+    import sys
+
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    os.environ.setdefault("MKL_NUM_THREADS", "1")
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
+
+
+class RayExecutor:
+    """Ray tasks. ``address``: None starts a local Ray (``num_cpus``), or give a cluster address.
+
+    Each task asks for ``cpus_per_job`` CPUs (an env worker; the VLA is usually a server it talks to
+    by URL). ``runtime_env`` is passed to ``ray.init`` (e.g. ``{"pip": [...]}`` or a ``working_dir``).
+    A task whose worker dies is rerun up to ``max_retries`` times, then its episodes are reported as errors.
+    """
+
+    def __init__(
+        self,
+        address: str | None = None,
+        *,
+        num_cpus: int | None = None,
+        cpus_per_job: float = 1.0,
+        runtime_env: dict[str, Any] | None = None,
+        max_retries: int = 2,
+    ) -> None:
+        try:
+            import ray
+        except ImportError as err:
+            raise ConfigError("the Ray executor needs ray: pip install 'vlasteer[ray]'") from err
+        self._ray = ray
+        if not ray.is_initialized():
+            kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
+            if runtime_env:
+                kwargs["runtime_env"] = runtime_env
+            if address is None:
+                ray.init(num_cpus=num_cpus, **kwargs)
+            else:
+                ray.init(address=address, **kwargs)
+        # Ray retries a task whose worker or node dies; exceptions raised by the job itself are not retried
+        self.max_retries = max_retries
+        self._remote = ray.remote(num_cpus=cpus_per_job, max_retries=max_retries)(_ray_task)
+        from ray import exceptions as rex
+
+        self._system_errors = tuple(
+            getattr(rex, name)
+            for name in (
+                "WorkerCrashedError",
+                "NodeDiedError",
+                "ObjectLostError",
+                "OwnerDiedError",
+                "LocalRayletDiedError",
+            )
+            if hasattr(rex, name)
+        )
+
+    def imap(self, jobs: Sequence[Job]) -> Iterator[tuple[int, list[EpisodeResult]]]:
+        ray = self._ray
+        refs = {self._remote.remote(i, job): i for i, job in enumerate(jobs)}
+        pending = list(refs)
+        try:
+            while pending:
+                ready, pending = ray.wait(pending, num_returns=1)
+                try:
+                    yield ray.get(ready[0])
+                except self._system_errors as err:
+                    # Ray already retried the task max_retries times on fresh workers
+                    i = refs[ready[0]]
+                    yield (
+                        i,
+                        failed_results(
+                            jobs[i], f"Ray worker failed: {type(err).__name__}: {err}", self.max_retries + 1
+                        ),
+                    )
+        finally:
+            for ref in pending:
+                ray.cancel(ref)
+
+    def map(self, jobs: Sequence[Job]) -> list[list[EpisodeResult]]:
+        return _collect(self.imap(jobs), len(jobs))
+
+    def shutdown(self) -> None:
+        self._ray.shutdown()
+
+
+def _ray_task(index: int, job: Job) -> tuple[int, list[EpisodeResult]]:
+    _worker_init()
+    return _run_indexed(index, job)
+
+
+def make_executor(kind: str = "inprocess", **kwargs: Any) -> Executor:
+    """``inprocess``, ``process`` (``max_workers``) or ``ray`` (``address``, ``num_cpus``, ``cpus_per_job``)."""
+    from vlasteer.errors import check_name
+
+    backends = {"inprocess": InProcessExecutor, "process": ProcessPoolExecutor, "ray": RayExecutor}
+    return backends[check_name("executor", kind, backends)](**kwargs)
+
+
+# -- jobs + store ----------------------------------------------------------------------------------
+
+
+def shard(job: Job, shard_size: int) -> list[Job]:
+    """Split a job into jobs of at most ``shard_size`` specs (same name: store keys are unchanged)."""
+    if shard_size < 1:
+        raise ConfigError(f"shard_size must be >= 1, got {shard_size}")
+    return [
+        dataclasses.replace(job, specs=job.specs[i : i + shard_size])
+        for i in range(0, len(job.specs), shard_size)
+    ]
+
+
+@dataclass(frozen=True)
+class _Sources:
+    """Picklable factory of the per-spec sources of a packed unit: each job's source is built once."""
+
+    parts: tuple[tuple[Callable[[], LanguageSource], int], ...]
+    """(source factory, number of consecutive specs it serves)."""
+
+    def __call__(self) -> list[LanguageSource]:
+        out: list[LanguageSource] = []
+        for factory, n in self.parts:
+            out += [factory()] * n
+        return out
+
+
+def _group_key(job: Job) -> Any:
+    try:
+        return pickle.dumps((job.env, job.vla, job.rollout))
+    except Exception:  # unpicklable factories (in-process only): group by identity
+        return (id(job.env), id(job.vla), job.rollout)
+
+
+def run_jobs(
+    executor: Executor,
+    jobs: Sequence[Job],
+    *,
+    store=None,
+    shard_size: int | None = 256,
+    progress: bool = True,
+) -> list[list[EpisodeResult]]:
+    """Run ``jobs`` on ``executor``; with an ``EpisodeStore``, skip stored episodes and store new ones as units finish.
+
+    Episodes of jobs that share the env, VLA and rollout config are packed together and cut into units
+    of at most ``shard_size`` episodes (None: one unit per group), each unit one engine run with a
+    source per episode. So many small jobs (search candidates of 25 rollouts) fill the same env batch,
+    the units spread over the workers, and a kill loses at most the units in flight.
+    Returns ``result[j][i]`` for ``jobs[j].specs[i]`` (stored episodes are read back without frames).
+    """
+    from vlasteer.store import check_unique
+    from vlasteer.store import episode_key
+
+    if shard_size is not None and shard_size < 1:
+        raise ConfigError(f"shard_size must be >= 1 (or None), got {shard_size}")
+    done = store.done_keys() if store is not None else set()
+    groups: dict[Any, list[tuple[int, int]]] = {}  # group key -> pending (job index, spec index)
+    for j, job in enumerate(jobs):
+        check_unique(job.specs, job.name)
+        todo = [(j, i) for i, s in enumerate(job.specs) if episode_key(job.name, s) not in done]
+        if todo:
+            groups.setdefault(_group_key(job), []).extend(todo)
+    units: list[tuple[list[tuple[int, int]], Job]] = []
+    for members in groups.values():
+        size = shard_size or len(members)
+        for k in range(0, len(members), size):
+            part = members[k : k + size]
+            runs: list[list] = []  # consecutive episodes of the same job share one source
+            for j, _ in part:
+                if runs and runs[-1][0] == j:
+                    runs[-1][1] += 1
+                else:
+                    runs.append([j, 1])
+            first = jobs[part[0][0]]
+            unit = Job(
+                name=f"unit-{len(units)}",
+                env=first.env,
+                vla=first.vla,
+                source=_Sources(tuple((jobs[j].source, n) for j, n in runs)),
+                specs=tuple(jobs[j].specs[i] for j, i in part),
+                rollout=first.rollout,
+            )
+            units.append((part, unit))
+    out: list[list[EpisodeResult | None]] = [[None] * len(job.specs) for job in jobs]
+    total = sum(len(part) for part, _ in units)
+    bar = None
+    if progress and total:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=total, desc="episodes", unit="ep", dynamic_ncols=True)
+    n_ok = n_success = n_error = 0
+    try:
+        for u, results in executor.imap([unit for _, unit in units]):
+            part, _ = units[u]
+            for (j, i), r in zip(part, results, strict=True):
+                r.index = i
+                out[j][i] = r
+                if store is not None:
+                    store.append(jobs[j].name, r, jobs[j].meta)
+                n_ok += r.ok
+                n_success += r.success
+                n_error += not r.ok
+            if store is not None:
+                store.flush()
+            if bar is not None:
+                bar.set_postfix(
+                    success=f"{n_success / n_ok:.2f}" if n_ok else "-", errors=n_error, refresh=False
+                )
+                bar.update(len(part))
+    finally:
+        if bar is not None:
+            bar.close()
+    if store is not None and any(r is None for rs in out for r in rs):
+        for j, job in enumerate(jobs):
+            if any(r is None for r in out[j]):
+                stored = {episode_key(job.name, r.spec): r for r in store.results(job.name)}
+                for i, s in enumerate(job.specs):
+                    if out[j][i] is None:
+                        out[j][i] = stored[episode_key(job.name, s)]
+    return out  # type: ignore[return-value]

@@ -1,0 +1,182 @@
+"""Executors: the same seeded jobs give the same results in-process, in a process pool and on Ray."""
+
+from __future__ import annotations
+
+import functools
+
+import pytest
+
+from vlasteer.errors import ConfigError
+from vlasteer.errors import UnknownNameError
+from vlasteer.executor import Executor
+from vlasteer.executor import InProcessExecutor
+from vlasteer.executor import Job
+from vlasteer.executor import ProcessPoolExecutor
+from vlasteer.executor import make_executor
+from vlasteer.executor import run_jobs
+from vlasteer.executor import shard
+from vlasteer.language_sources import OracleSubtasks
+from vlasteer.language_sources import TaskInstruction
+from vlasteer.store import EpisodeStore
+from vlasteer.testing import DyingEnvFactory
+from vlasteer.testing import PointReachEnv
+from vlasteer.testing import PromptedPointVLA
+from vlasteer.testing import point_specs
+
+
+def jobs(b: int = 4) -> list[Job]:
+    return [
+        Job("base", functools.partial(PointReachEnv, b), PromptedPointVLA, TaskInstruction, point_specs(9)),
+        Job(
+            "oracle",
+            functools.partial(PointReachEnv, b),
+            PromptedPointVLA,
+            OracleSubtasks,
+            point_specs(7, seed0=100),
+        ),
+    ]
+
+
+def outcome(results_per_job):
+    return [[(r.spec, r.success, r.length, r.prompts, r.error) for r in rs] for rs in results_per_job]
+
+
+@pytest.fixture(scope="module")
+def reference():
+    return outcome(InProcessExecutor().map(jobs()))
+
+
+def test_in_process_results_do_not_depend_on_batch_size_or_sharding(reference):
+    assert outcome(InProcessExecutor().map(jobs(b=1))) == reference
+    sharded = [s for job in jobs(b=3) for s in shard(job, 2)]
+    flat = [r for rs in InProcessExecutor().map(sharded) for r in rs]
+    assert [(r.spec, r.success, r.length, r.prompts, r.error) for r in flat] == [
+        e for rs in reference for e in rs
+    ]
+    successes = [e[1] for rs in reference for e in rs]
+    assert any(successes)
+    assert not all(successes)
+
+
+@pytest.mark.slow
+def test_process_pool_matches_in_process(reference):
+    with ProcessPoolExecutor(max_workers=2) as ex:
+        assert isinstance(ex, Executor)
+        assert outcome(ex.map(jobs(b=2))) == reference
+        got = run_jobs(ex, jobs(b=5), shard_size=3, progress=False)
+    assert outcome(got) == reference
+
+
+@pytest.mark.slow
+def test_ray_local_matches_in_process(reference):
+    pytest.importorskip("ray")
+    ex = make_executor("ray", num_cpus=2)
+    try:
+        assert outcome(run_jobs(ex, jobs(b=3), shard_size=4, progress=False)) == reference
+    finally:
+        ex.shutdown()
+
+
+@pytest.mark.slow
+def test_a_dying_worker_is_retried_then_reported_as_errors(tmp_path, reference):
+    base = jobs()[0]
+    once = Job(
+        base.name, DyingEnvFactory(str(tmp_path / "once"), 4, deaths=1), base.vla, base.source, base.specs
+    )
+    always = Job(
+        "doomed",
+        DyingEnvFactory(str(tmp_path / "always"), 4, deaths=99),
+        base.vla,
+        base.source,
+        base.specs[:2],
+    )
+    with ProcessPoolExecutor(max_workers=1, max_job_attempts=2) as ex:
+        survived = ex.map([once])
+        assert outcome(survived) == reference[:1]  # rerun on a fresh worker, same results
+        store = EpisodeStore(tmp_path / "s")
+        [doomed] = run_jobs(ex, [always], store=store, progress=False)
+    assert all(not r.ok and "worker process died" in r.error and r.attempts == 2 for r in doomed)
+    assert len(store.errors()) == 2
+    assert len(store.episodes()) == 0  # not done: a rerun tries them again
+
+
+def test_run_jobs_with_a_store_resumes_without_duplicates(tmp_path, reference):
+    store = EpisodeStore(tmp_path / "s")
+    first = run_jobs(InProcessExecutor(), [jobs()[0]], store=store, shard_size=4, progress=False)
+    assert outcome(first) == reference[:1]
+    vla_calls = []
+
+    class CountingVLA(PromptedPointVLA):
+        def infer(self, *a, **k):
+            vla_calls.append(1)
+            return super().infer(*a, **k)
+
+    again = [*jobs()]
+    again = [Job(j.name, j.env, CountingVLA, j.source, j.specs) for j in again]
+    got = run_jobs(InProcessExecutor(), again, store=store, shard_size=4, progress=False)
+    assert outcome(got) == reference
+    assert len(store.episodes()) == 16
+    assert store.episodes()["key"].is_unique
+    assert len(store.episodes("base")) == 9  # the finished job was not rerun
+    n_oracle_replans = sum(len(r.prompts) for r in got[1])
+    assert len(vla_calls) <= n_oracle_replans
+
+
+BATCHES: list[int] = []
+
+
+class BatchCountingVLA(PromptedPointVLA):
+    def infer(self, observations, prompts, noise_seeds=None):
+        BATCHES.append(len(prompts))
+        return super().infer(observations, prompts, noise_seeds)
+
+
+def test_run_jobs_packs_small_jobs_into_one_batch(reference):
+    # four "search candidates" of 4 episodes each, on a 16-slot env: one engine run, full batches
+    specs = point_specs(16)
+    small = [
+        Job(
+            f"cand{c}",
+            functools.partial(PointReachEnv, 16),
+            BatchCountingVLA,
+            TaskInstruction,
+            specs[c * 4 : c * 4 + 4],
+        )
+        for c in range(4)
+    ]
+    BATCHES.clear()
+    packed = run_jobs(InProcessExecutor(), small, progress=False)
+    assert BATCHES[0] == 16
+    apart = InProcessExecutor().map(small)
+    assert outcome(packed) == outcome(apart)
+    assert [r.spec for rs in packed for r in rs] == specs
+
+
+def test_bad_executor_config_is_explained():
+    with pytest.raises(UnknownNameError, match="process"):
+        make_executor("proces")
+    with pytest.raises(ConfigError, match="max_workers"):
+        ProcessPoolExecutor(max_workers=0)
+    with pytest.raises(ConfigError, match="factory"):
+        Job("x", PointReachEnv(1), PromptedPointVLA, TaskInstruction, ())
+    with pytest.raises(ConfigError, match="shard_size"):
+        shard(jobs()[0], 0)
+
+
+def test_rollouts_over_an_openpi_server_match_in_process_and_stop_when_it_goes_down():
+    # remote workers talk to a VLA server by URL: a loopback server stands in for the GPU machine
+    openpi = pytest.importorskip("vlasteer.vlas.openpi")
+    from vlasteer.rollout import RolloutConfig
+    from vlasteer.rollout import VLAUnavailableError
+    from vlasteer.rollout import run_episodes
+
+    specs = point_specs(8)
+    ref = run_episodes(PointReachEnv(4), PromptedPointVLA(), TaskInstruction(), specs, progress=False)
+    with openpi.PolicyServer(PromptedPointVLA(), port=0) as server:
+        client = openpi.connect(server.url, "tabletop", max_reconnects=0, request_timeout_s=10)
+        got = run_episodes(PointReachEnv(4), client, TaskInstruction(), specs, progress=False)
+    # the server honours per-row noise seeds, so the same seeds give the same episodes over the wire
+    assert outcome([got]) == outcome([ref])
+    down = RolloutConfig(max_consecutive_vla_failures=2, progress=False)
+    with pytest.raises(VLAUnavailableError, match="failed 2 calls in a row"):
+        run_episodes(PointReachEnv(4), client, TaskInstruction(), specs, config=down)
