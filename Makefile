@@ -13,7 +13,7 @@ export MKL_NUM_THREADS ?= 1
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -e ".[dev,ray,qwen]"
+	$(BIN)/pip install --quiet -e ".[dev,ray,qwen,libero]"
 	touch $(STAMP)
 
 demo: $(STAMP)

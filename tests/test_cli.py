@@ -100,3 +100,13 @@ def test_console_script_runs_as_a_module():
         [sys.executable, "-m", "vlasteer.cli", "--version"], capture_output=True, text=True, check=True
     )
     assert out.stdout.strip()
+
+
+def test_render_dispatches_on_env_flag():
+    from vlasteer.render import split_env_flag
+
+    assert split_env_flag(["--out", "x"]) == ("tabletop", ["--out", "x"])
+    assert split_env_flag(["--env", "libero", "--out", "x"]) == ("libero", ["--out", "x"])
+    assert split_env_flag(["--env=libero"]) == ("libero", [])
+    with pytest.raises(UnknownNameError, match="Did you mean 'libero'"):
+        split_env_flag(["--env", "libro"])
