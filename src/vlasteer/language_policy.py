@@ -1,0 +1,682 @@
+"""The language feedback policy (LFP) seam: observation + task -> one line of language for the VLA.
+
+An LFP is queried at every replan step. Its contract:
+
+- ``generate(observations, tasks) -> list[str]``: greedy decoding, one clean line per row (see
+  ``clean_line``: ``_`` and newlines become spaces, whitespace collapses, long output is cut at a
+  word boundary), so the result can go straight into a pi0.5 prompt;
+- ``features(observations, tasks) -> (B, d) float32``: the final hidden state after the whole prompt,
+  the input of the improvement head (each backend documents which token);
+- ``train(dataset, hyperparameters) -> TrainSummary``: token cross-entropy on the target only, used
+  by narrated fine-tuning (SFT) and rejection fine-tuning (RFT) alike;
+- ``save(path)`` and the module-level ``load(path)``.
+
+Both backends (``lfps/builtin.py``, ``lfps/qwen3vl.py``) train through the one loop in ``fit``:
+deterministic data order, AdamW from ``TrainConfig``, autocast where supported, checkpoints every
+``checkpoint_every`` steps and resume from the newest one, a tqdm progress bar. A backend supplies
+only its loss and which tensors are trainable (``Trainable``).
+
+The dataset both train on is ``LanguageDataset``: rows of (agent image, wrist image, task, target),
+stored as one ``.npz`` file (numpy only, no pickle) at ``dataset_path(run_dir, name)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import importlib
+import json
+import math
+import os
+import shutil
+import time
+from collections.abc import Iterable
+from collections.abc import Mapping
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+from typing import Literal
+from typing import Protocol
+from typing import runtime_checkable
+
+import numpy as np
+
+from vlasteer.environment import Observation
+from vlasteer.errors import ConfigError
+from vlasteer.errors import VlasteerError
+from vlasteer.errors import check_name
+
+MANIFEST = "lfp.json"
+"""Every saved LFP directory holds this file: ``{"backend": NAME, ...}``; ``load`` dispatches on it."""
+
+MAX_LINE_CHARS = 200
+"""Generated lines are cut to at most this many characters (pi0.5 truncates prompts at 200 tokens,
+and a character is never more than a token, so a line this long always fits)."""
+
+IMAGE_KEYS = ("agent_image", "wrist_image")
+"""The observation entries an LFP reads: (B, S, S, 3) uint8 each."""
+
+BACKENDS: dict[str, str] = {
+    "builtin": "vlasteer.lfps.builtin:BuiltinLFP",
+    "qwen3vl": "vlasteer.lfps.qwen3vl:Qwen3VLLFP",
+}
+"""Backend name -> ``module:Class``; the class has ``load(path, **overrides)``."""
+
+
+# --------------------------------------------------------------------------------------------------
+# The protocol
+
+
+@runtime_checkable
+class LanguagePolicy(Protocol):
+    @property
+    def feature_dim(self) -> int:
+        """d, the width of ``features``."""
+        ...
+
+    def generate(self, observations: Observation, tasks: Sequence[str]) -> list[str]:
+        """Greedy one-line language for each of B rows (``observations`` holds ``IMAGE_KEYS``)."""
+        ...
+
+    def features(self, observations: Observation, tasks: Sequence[str]) -> np.ndarray:
+        """(B, d) float32: the final hidden state after the whole prompt."""
+        ...
+
+    def train(
+        self,
+        dataset: LanguageDataset,
+        hyperparameters: TrainConfig,
+        *,
+        checkpoint_dir: str | Path | None = None,
+        progress: bool = True,
+    ) -> TrainSummary:
+        """Minimise token cross-entropy of ``dataset.target`` given observation and task."""
+        ...
+
+    def save(self, path: str | Path) -> Path:
+        """Write a directory that ``load(path)`` restores exactly (same generate and features)."""
+        ...
+
+
+def load(path: str | Path, **overrides: Any) -> LanguagePolicy:
+    """Load a saved LFP of any backend; ``overrides`` (e.g. ``device="cuda"``) go to the backend."""
+    path = Path(path)
+    manifest_file = path / MANIFEST
+    if not manifest_file.is_file():
+        raise VlasteerError(
+            f"{path} is not a saved language feedback policy (no {MANIFEST}); "
+            "pass the directory written by `vlasteer sft` or LanguagePolicy.save"
+        )
+    try:
+        manifest = json.loads(manifest_file.read_text())
+    except json.JSONDecodeError as err:
+        raise VlasteerError(f"{manifest_file} is not valid JSON ({err}); re-save the policy") from err
+    backend = check_name("LFP backend", str(manifest.get("backend")), BACKENDS)
+    return backend_class(backend).load(path, **overrides)
+
+
+def backend_class(name: str) -> type:
+    module, _, cls = BACKENDS[check_name("LFP backend", name, BACKENDS)].partition(":")
+    return getattr(importlib.import_module(module), cls)
+
+
+def write_manifest(path: Path, backend: str, **fields: Any) -> None:
+    from vlasteer.config import write_json
+
+    write_json(path / MANIFEST, {"backend": backend, **fields})
+
+
+def read_manifest(path: str | Path, backend: str) -> dict[str, Any]:
+    manifest = json.loads((Path(path) / MANIFEST).read_text())
+    if manifest.get("backend") != backend:
+        raise VlasteerError(
+            f"{path} holds a {manifest.get('backend')!r} LFP, not {backend!r}; load it with vlasteer.language_policy.load"
+        )
+    return manifest
+
+
+# --------------------------------------------------------------------------------------------------
+# Inputs and outputs
+
+
+def clean_line(text: str, max_chars: int = MAX_LINE_CHARS) -> str:
+    """One prompt-safe line: ``_``, newlines and tabs -> spaces, whitespace collapsed, cut at a word boundary."""
+    line = " ".join(text.replace("_", " ").split())
+    if len(line) <= max_chars:
+        return line
+    head = line[: max_chars + 1]
+    if " " not in head:  # one 200-character "word" has no boundary to cut at; a hard cut beats nothing
+        return line[:max_chars]
+    return head.rsplit(" ", 1)[0].rstrip()
+
+
+def check_inputs(observations: Observation, tasks: Sequence[str]) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """Validate a batch and return (agent (B,S,S,3) uint8, wrist (B,S,S,3) uint8, tasks)."""
+    if isinstance(tasks, str):
+        raise VlasteerError("tasks must be a list of strings, one per observation row, not a single string")
+    tasks = list(tasks)
+    if not isinstance(observations, Mapping):
+        raise VlasteerError(f"observations must be a dict of arrays, got {type(observations).__name__}")
+    images = []
+    for key in IMAGE_KEYS:
+        if key not in observations:
+            raise VlasteerError(
+                f"observations lack {key!r} (have {sorted(observations)}); an LFP reads {', '.join(IMAGE_KEYS)}"
+            )
+        arr = np.asarray(observations[key])
+        if arr.ndim != 4 or arr.shape[-1] != 3:
+            raise VlasteerError(f"observations[{key!r}] must be (B, S, S, 3) RGB, got shape {arr.shape}")
+        if arr.dtype != np.uint8:
+            raise VlasteerError(f"observations[{key!r}] must be uint8 (0..255), got {arr.dtype}")
+        images.append(arr)
+    agent, wrist = images
+    if not len(agent) == len(wrist) == len(tasks):
+        raise VlasteerError(
+            f"batch sizes disagree: {len(agent)} agent images, {len(wrist)} wrist images, {len(tasks)} tasks"
+        )
+    for i, t in enumerate(tasks):
+        if not isinstance(t, str) or not t.strip():
+            raise VlasteerError(f"task {i} must be a non-empty string, got {t!r}")
+    return agent, wrist, tasks
+
+
+# --------------------------------------------------------------------------------------------------
+# The dataset both backends train on
+
+
+@dataclass(frozen=True, eq=False)
+class LanguageDataset:
+    """N rows of (observation, task, target language): D_nar for SFT, D_RFT for RFT.
+
+    Saved as one ``.npz`` (``save``/``load``) with arrays ``agent_image`` (N,S,S,3) uint8,
+    ``wrist_image`` (N,S,S,3) uint8, ``task`` (N,) unicode and ``target`` (N,) unicode; readable
+    with ``numpy.load`` alone. ``episode`` and ``step`` (N,) int64 are optional provenance.
+    """
+
+    agent_image: np.ndarray
+    """(N, S, S, 3) uint8 agent-view images."""
+    wrist_image: np.ndarray
+    """(N, S, S, 3) uint8 wrist-view images."""
+    task: tuple[str, ...]
+    """The task description each row was collected under (what the LFP is told)."""
+    target: tuple[str, ...]
+    """The language the LFP should say at that observation (narration l_t, or l*_t for RFT)."""
+    episode: np.ndarray | None = None
+    """(N,) int64 episode id of each row, when known."""
+    step: np.ndarray | None = None
+    """(N,) int64 replan step of each row within its episode, when known."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "task", tuple(self.task))
+        object.__setattr__(self, "target", tuple(self.target))
+        agent, _wrist, _ = check_inputs(
+            {"agent_image": self.agent_image, "wrist_image": self.wrist_image}, list(self.task)
+        )
+        if len(self.target) != len(agent):
+            raise VlasteerError(f"dataset has {len(agent)} images but {len(self.target)} targets")
+        for i, t in enumerate(self.target):
+            if not isinstance(t, str) or not clean_line(t):
+                raise VlasteerError(f"dataset target {i} is empty or not a string ({t!r}); drop the row")
+        for name in ("episode", "step"):
+            value = getattr(self, name)
+            if value is not None:
+                value = np.asarray(value, dtype=np.int64)
+                if value.shape != (len(agent),):
+                    raise VlasteerError(f"dataset {name} must have shape ({len(agent)},), got {value.shape}")
+                object.__setattr__(self, name, value)
+
+    def __len__(self) -> int:
+        return len(self.target)
+
+    def observations(self, index: Sequence[int] | np.ndarray) -> Observation:
+        index = np.asarray(index, dtype=np.int64)
+        return {"agent_image": self.agent_image[index], "wrist_image": self.wrist_image[index]}
+
+    def subset(self, index: Sequence[int] | np.ndarray) -> LanguageDataset:
+        index = np.asarray(index, dtype=np.int64)
+        return LanguageDataset(
+            agent_image=self.agent_image[index],
+            wrist_image=self.wrist_image[index],
+            task=[self.task[i] for i in index],
+            target=[self.target[i] for i in index],
+            episode=None if self.episode is None else self.episode[index],
+            step=None if self.step is None else self.step[index],
+        )
+
+    def fingerprint(self) -> str:
+        """A short hash of the rows' language and image sizes; a resumed run refuses other data."""
+        h = hashlib.sha256()
+        h.update(repr((self.agent_image.shape, self.wrist_image.shape)).encode())
+        for task, target in zip(self.task, self.target, strict=True):
+            h.update(task.encode() + b"\0" + target.encode() + b"\1")
+        return h.hexdigest()[:16]
+
+    @classmethod
+    def from_rows(cls, rows: Iterable[Mapping[str, Any]]) -> LanguageDataset:
+        """Rows are dicts with ``agent_image``, ``wrist_image`` (S,S,3) uint8, ``task``, ``target``."""
+        rows = list(rows)
+        if not rows:
+            raise VlasteerError("a LanguageDataset needs at least one row")
+        for i, r in enumerate(rows):
+            missing = {"agent_image", "wrist_image", "task", "target"} - set(r)
+            if missing:
+                raise VlasteerError(f"dataset row {i} lacks {sorted(missing)}")
+        optional = {
+            name: np.array([r[name] for r in rows]) if all(name in r for r in rows) else None
+            for name in ("episode", "step")
+        }
+        return cls(
+            agent_image=np.stack([np.asarray(r["agent_image"]) for r in rows]),
+            wrist_image=np.stack([np.asarray(r["wrist_image"]) for r in rows]),
+            task=[r["task"] for r in rows],
+            target=[r["target"] for r in rows],
+            **optional,
+        )
+
+    @classmethod
+    def concat(cls, parts: Sequence[LanguageDataset]) -> LanguageDataset:
+        if not parts:
+            raise VlasteerError("nothing to concatenate")
+        keep = {n: all(getattr(p, n) is not None for p in parts) for n in ("episode", "step")}
+        return cls(
+            agent_image=np.concatenate([p.agent_image for p in parts]),
+            wrist_image=np.concatenate([p.wrist_image for p in parts]),
+            task=[t for p in parts for t in p.task],
+            target=[t for p in parts for t in p.target],
+            **{n: np.concatenate([getattr(p, n) for p in parts]) if k else None for n, k in keep.items()},
+        )
+
+    def save(self, path: str | Path) -> Path:
+        """Write atomically as a compressed ``.npz``."""
+        path = Path(path)
+        if path.suffix != ".npz":
+            raise ConfigError(f"dataset path must end in .npz, got {path}")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        arrays: dict[str, np.ndarray] = {
+            "agent_image": self.agent_image,
+            "wrist_image": self.wrist_image,
+            "task": np.array(self.task, dtype=np.str_),
+            "target": np.array(self.target, dtype=np.str_),
+        }
+        for name in ("episode", "step"):
+            if getattr(self, name) is not None:
+                arrays[name] = getattr(self, name)
+        tmp = path.with_name(path.name + ".tmp.npz")
+        np.savez_compressed(tmp, **arrays)
+        tmp.replace(path)
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> LanguageDataset:
+        path = Path(path)
+        if not path.is_file():
+            raise VlasteerError(
+                f"no language dataset at {path}; run the stage that writes it (`vlasteer narrate` for D_nar) "
+                "or pass --data PATH to a .npz written by LanguageDataset.save"
+            )
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                missing = {"agent_image", "wrist_image", "task", "target"} - set(z.files)
+                if missing:
+                    raise VlasteerError(f"{path} is not a language dataset: it lacks {sorted(missing)}")
+                return cls(
+                    agent_image=z["agent_image"],
+                    wrist_image=z["wrist_image"],
+                    task=[str(t) for t in z["task"]],
+                    target=[str(t) for t in z["target"]],
+                    episode=z["episode"] if "episode" in z.files else None,
+                    step=z["step"] if "step" in z.files else None,
+                )
+        except (OSError, ValueError) as err:
+            raise VlasteerError(f"cannot read language dataset {path}: {err}") from err
+
+
+def dataset_path(run_dir: str | Path, name: str) -> Path:
+    """Where stage datasets live in a run directory: ``RUN/datasets/D_<name>.npz`` (name: nar, rft)."""
+    return Path(run_dir) / "datasets" / f"D_{name}.npz"
+
+
+def load_run_dataset(run_dir: str | Path, name: str = "nar") -> LanguageDataset:
+    """The language dataset ``D_<name>`` of a run directory (D_nar from narration, D_rft from RFT collection)."""
+    return LanguageDataset.load(dataset_path(run_dir, name))
+
+
+# --------------------------------------------------------------------------------------------------
+# Training configuration
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Hyperparameters of one LFP fine-tuning run (SFT or RFT). Defaults are the paper's SFT table."""
+
+    learning_rate: float = 1e-5
+    """AdamW learning rate (paper: 1e-5 for both SFT and expert iteration)."""
+    weight_decay: float = 0.01
+    """AdamW decoupled weight decay (paper: 0.01 for SFT, 0 for expert iteration)."""
+    batch_size: int = 1
+    """Rows per optimiser step, no gradient accumulation (paper: 1)."""
+    epochs: int = 1
+    """Passes over the dataset (paper: 1)."""
+    max_steps: int | None = None
+    """Stop after this many optimiser steps in total (None: epochs decide)."""
+    precision: Literal["auto", "bf16", "fp32"] = "auto"
+    """Autocast precision: auto = bf16 on a GPU that supports it (paper: bfloat16), fp32 on CPU."""
+    max_grad_norm: float | None = 1.0
+    """Clip the global gradient norm to this (None: no clipping; 1.0 is the transformers Trainer default)."""
+    warmup_steps: int = 0
+    """Linear learning-rate warm-up steps; constant afterwards (the paper states no schedule)."""
+    adam_betas: tuple[float, float] = (0.9, 0.999)
+    """AdamW (beta1, beta2)."""
+    seed: int = 0
+    """Seeds the data order of every epoch (a resumed run sees the same order) and dropout."""
+    checkpoint_every: int = 200
+    """Write a resumable checkpoint every this many steps (and always at the end)."""
+    keep_checkpoints: int = 2
+    """How many step checkpoints to keep; older ones are deleted."""
+
+    def __post_init__(self) -> None:
+        if not (self.learning_rate > 0 and math.isfinite(self.learning_rate)):
+            raise ConfigError(f"learning_rate must be a positive number, got {self.learning_rate}")
+        if self.weight_decay < 0:
+            raise ConfigError(f"weight_decay must be >= 0, got {self.weight_decay}")
+        if self.batch_size < 1:
+            raise ConfigError(f"batch_size must be >= 1, got {self.batch_size}")
+        if self.epochs < 1:
+            raise ConfigError(f"epochs must be >= 1, got {self.epochs}")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise ConfigError(f"max_steps must be >= 1 or None, got {self.max_steps}")
+        if self.precision not in ("auto", "bf16", "fp32"):
+            raise ConfigError(f"precision must be 'auto', 'bf16' or 'fp32', got {self.precision!r}")
+        if self.max_grad_norm is not None and self.max_grad_norm <= 0:
+            raise ConfigError(f"max_grad_norm must be positive or None, got {self.max_grad_norm}")
+        if self.warmup_steps < 0:
+            raise ConfigError(f"warmup_steps must be >= 0, got {self.warmup_steps}")
+        if len(self.adam_betas) != 2 or not all(0 <= b < 1 for b in self.adam_betas):
+            raise ConfigError(f"adam_betas must be two numbers in [0, 1), got {self.adam_betas}")
+        if self.checkpoint_every < 1:
+            raise ConfigError(f"checkpoint_every must be >= 1, got {self.checkpoint_every}")
+        if self.keep_checkpoints < 1:
+            raise ConfigError(f"keep_checkpoints must be >= 1, got {self.keep_checkpoints}")
+
+    def total_steps(self, num_rows: int) -> int:
+        steps = math.ceil(num_rows / self.batch_size) * self.epochs
+        return steps if self.max_steps is None else min(steps, self.max_steps)
+
+
+TRAIN_PRESETS: dict[str, TrainConfig] = {
+    # The paper's narrated fine-tuning table (Qwen3-VL-4B + LoRA).
+    "sft": TrainConfig(learning_rate=1e-5, weight_decay=0.01, batch_size=1, epochs=1),
+    # The paper's expert-iteration table: from the SFT checkpoint, no weight decay.
+    "rft": TrainConfig(learning_rate=1e-5, weight_decay=0.0, batch_size=1, epochs=1),
+    # Two steps, a checkpoint after each: the train-and-resume smoke test.
+    "debug": TrainConfig(learning_rate=1e-5, batch_size=1, max_steps=2, checkpoint_every=1),
+    # The built-in LFP starts from random weights rather than a pretrained VLM, so one epoch at 1e-5
+    # with batch 1 teaches it nothing; these are the values it needs to learn D_nar on CPU in minutes.
+    # The step caps bound CPU time on a large D_nar (bench/lfp_builtin.py: loss < 0.1 by ~200 steps).
+    "builtin-sft": TrainConfig(learning_rate=1e-3, weight_decay=0.01, batch_size=32, epochs=4, max_steps=600),
+    "builtin-rft": TrainConfig(learning_rate=3e-4, weight_decay=0.0, batch_size=32, epochs=2, max_steps=300),
+}
+
+
+STAGE_PRESETS: dict[str, dict[str, str]] = {
+    "builtin": {"sft": "builtin-sft", "rft": "builtin-rft"},
+    "qwen3vl": {"sft": "sft", "rft": "rft"},
+}
+"""Backend -> stage -> the ``TRAIN_PRESETS`` name it trains with by default."""
+
+
+def train_preset(backend: str, stage: str) -> TrainConfig:
+    """The default hyperparameters of ``stage`` ("sft" or "rft") for an LFP ``backend``."""
+    stages = STAGE_PRESETS[check_name("LFP backend", backend, STAGE_PRESETS)]
+    return TRAIN_PRESETS[stages[check_name("training stage", stage, stages)]]
+
+
+@dataclass(frozen=True)
+class TrainSummary:
+    """What a training run did; ``losses`` covers every step, including ones restored on resume."""
+
+    steps: int
+    """Optimiser steps completed in total."""
+    total_steps: int
+    """Steps the run was configured for."""
+    resumed_from: int
+    """Step restored from a checkpoint at start (0: trained from scratch)."""
+    losses: tuple[float, ...]
+    """Mean target-token cross-entropy of each step."""
+    target_tokens: int
+    """Target tokens seen across all steps."""
+    seconds: float
+    """Wall time of this invocation (restored steps not included)."""
+    checkpoint_dir: str | None = None
+    """Where resumable checkpoints were written."""
+
+    @property
+    def first_loss(self) -> float:
+        return self.losses[0] if self.losses else float("nan")
+
+    @property
+    def final_loss(self) -> float:
+        return self.losses[-1] if self.losses else float("nan")
+
+
+# --------------------------------------------------------------------------------------------------
+# The shared training loop
+
+
+class Trainable(Protocol):
+    """What ``fit`` needs of a backend: its loss and its trainable tensors."""
+
+    @property
+    def device(self) -> Any:  # torch.device
+        ...
+
+    def trainable_parameters(self) -> list[Any]:  # list[torch.nn.Parameter]
+        ...
+
+    def set_training(self, training: bool) -> None: ...
+
+    def loss(
+        self, observations: Observation, tasks: Sequence[str], targets: Sequence[str]
+    ) -> tuple[Any, int]:
+        """(mean cross-entropy over the batch's target tokens, as a scalar tensor; number of target tokens)."""
+        ...
+
+    def trainable_state(self) -> dict[str, Any]:
+        """The tensors a checkpoint must hold to restore training (LoRA weights, or all weights)."""
+        ...
+
+    def load_trainable_state(self, state: Mapping[str, Any]) -> None: ...
+
+
+def autocast_dtype(precision: str, device: Any) -> Any:
+    """The torch dtype to autocast to, or None for fp32."""
+    import torch
+
+    device = torch.device(device)
+    if precision == "fp32":
+        return None
+    if device.type == "cuda":
+        if torch.cuda.is_bf16_supported():
+            return torch.bfloat16
+        if precision == "bf16":
+            raise ConfigError(
+                "precision 'bf16' was asked for but this GPU does not support bfloat16; use 'fp32'"
+            )
+        return None
+    if precision == "bf16":
+        return torch.bfloat16  # CPU autocast supports bf16, it is just slow
+    return None
+
+
+def _epoch_order(num_rows: int, seed: int, epoch: int) -> np.ndarray:
+    return np.random.default_rng([seed, epoch]).permutation(num_rows)
+
+
+def _step_rows(num_rows: int, config: TrainConfig, step: int) -> np.ndarray:
+    """Row indices of optimiser step ``step`` (0-based); a pure function, so resume needs no RNG state."""
+    per_epoch = math.ceil(num_rows / config.batch_size)
+    epoch, k = divmod(step, per_epoch)
+    order = _epoch_order(num_rows, config.seed, epoch)
+    return order[k * config.batch_size : (k + 1) * config.batch_size]
+
+
+def _checkpoints(checkpoint_dir: Path) -> list[tuple[int, Path]]:
+    found = []
+    for p in checkpoint_dir.glob("step_*"):
+        if p.is_dir() and (p / "state.json").is_file() and p.name[5:].isdigit():
+            found.append((int(p.name[5:]), p))
+    return sorted(found)
+
+
+def _resume_key(dataset: LanguageDataset, config: TrainConfig) -> dict[str, Any]:
+    # max_steps and checkpoint cadence may change between runs; anything that changes the maths may not
+    keep = {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
+    for name in ("max_steps", "checkpoint_every", "keep_checkpoints"):
+        keep.pop(name)
+    return {"dataset": dataset.fingerprint(), "rows": len(dataset), "config": keep}
+
+
+def fit(
+    model: Trainable,
+    dataset: LanguageDataset,
+    config: TrainConfig,
+    *,
+    checkpoint_dir: str | Path | None = None,
+    progress: bool = True,
+    desc: str = "train LFP",
+) -> TrainSummary:
+    """Train ``model`` on ``dataset`` by target-token cross-entropy; resume from ``checkpoint_dir`` if it holds a checkpoint.
+
+    A checkpoint (``step_NNNNNNN/``) holds the trainable tensors, the optimiser state, the torch
+    RNG and the per-step losses; the data order is a function of (seed, epoch), so a run killed at
+    any moment and started again continues from the newest checkpoint and ends with the same
+    weights as a run that was never interrupted.
+    """
+    import torch
+    from tqdm.auto import tqdm
+
+    from vlasteer.config import to_jsonable
+
+    if len(dataset) == 0:
+        raise VlasteerError("the training dataset is empty; nothing to train on")
+    total = config.total_steps(len(dataset))
+    params = model.trainable_parameters()
+    if not params:
+        raise VlasteerError("the model has no trainable parameters")
+    optimizer = torch.optim.AdamW(
+        params,
+        lr=config.learning_rate,
+        weight_decay=config.weight_decay,
+        betas=tuple(config.adam_betas),
+    )
+
+    def lr_at(step: int) -> float:
+        if config.warmup_steps and step < config.warmup_steps:
+            return config.learning_rate * (step + 1) / config.warmup_steps
+        return config.learning_rate
+
+    losses: list[float] = []
+    tokens = 0
+    start = 0
+    rng_state = None
+    key = _resume_key(dataset, config)
+    ckpt_root = Path(checkpoint_dir) if checkpoint_dir is not None else None
+    if ckpt_root is not None:
+        ckpt_root.mkdir(parents=True, exist_ok=True)
+        found = _checkpoints(ckpt_root)
+        if found:
+            step, path = found[-1]
+            state = json.loads((path / "state.json").read_text())
+            if state.get("resume_key") != to_jsonable(key):
+                raise VlasteerError(
+                    f"the checkpoint in {ckpt_root} was made with other data or hyperparameters; "
+                    "point the run at a fresh output directory, or delete the old one to start over"
+                )
+            model.load_trainable_state(
+                torch.load(path / "trainable.pt", map_location="cpu", weights_only=True)
+            )
+            optimizer.load_state_dict(
+                torch.load(path / "optimizer.pt", map_location="cpu", weights_only=True)
+            )
+            rng_state = torch.load(path / "rng.pt", weights_only=True)
+            if (path / "cuda_rng.pt").is_file() and torch.cuda.is_available():
+                torch.cuda.set_rng_state_all(torch.load(path / "cuda_rng.pt", weights_only=True))
+            start, losses, tokens = step, list(state["losses"]), int(state["target_tokens"])
+    if start == 0:
+        torch.manual_seed(config.seed)
+    else:  # dropout continues from the exact random stream the killed run had reached
+        torch.set_rng_state(rng_state)
+
+    def save_checkpoint(step: int) -> None:
+        assert ckpt_root is not None
+        final = ckpt_root / f"step_{step:07d}"
+        tmp = ckpt_root / f".tmp_step_{step:07d}_{os.getpid()}"
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        torch.save({k: v.detach().cpu() for k, v in model.trainable_state().items()}, tmp / "trainable.pt")
+        torch.save(optimizer.state_dict(), tmp / "optimizer.pt")
+        torch.save(torch.get_rng_state(), tmp / "rng.pt")
+        if torch.device(model.device).type == "cuda":  # dropout on a GPU draws from the CUDA generator
+            torch.save(torch.cuda.get_rng_state_all(), tmp / "cuda_rng.pt")
+        (tmp / "state.json").write_text(
+            json.dumps(
+                {
+                    "step": step,
+                    "total_steps": total,
+                    "losses": losses,
+                    "target_tokens": tokens,
+                    "resume_key": to_jsonable(key),
+                },
+                indent=1,
+            )
+        )
+        shutil.rmtree(final, ignore_errors=True)
+        tmp.rename(final)  # the step directory appears whole or not at all
+        for _, old in _checkpoints(ckpt_root)[: -config.keep_checkpoints]:
+            shutil.rmtree(old, ignore_errors=True)
+
+    dtype = autocast_dtype(config.precision, model.device)
+    device_type = torch.device(model.device).type
+    t0 = time.perf_counter()
+    model.set_training(True)
+    bar = tqdm(total=total, initial=start, desc=desc, disable=not progress, dynamic_ncols=True)
+    try:
+        for step in range(start, total):
+            rows = _step_rows(len(dataset), config, step)
+            for group in optimizer.param_groups:
+                group["lr"] = lr_at(step)
+            optimizer.zero_grad(set_to_none=True)
+            with torch.autocast(device_type=device_type, dtype=dtype, enabled=dtype is not None):
+                loss, n_tokens = model.loss(
+                    dataset.observations(rows),
+                    [dataset.task[i] for i in rows],
+                    [dataset.target[i] for i in rows],
+                )
+            if not torch.isfinite(loss):
+                raise VlasteerError(
+                    f"training loss became {loss.item()} at step {step}; lower learning_rate or use precision fp32"
+                )
+            loss.backward()
+            if config.max_grad_norm is not None:
+                torch.nn.utils.clip_grad_norm_(params, config.max_grad_norm)
+            optimizer.step()
+            losses.append(float(loss.detach()))
+            tokens += int(n_tokens)
+            bar.update(1)
+            bar.set_postfix(loss=f"{losses[-1]:.3f}")
+            done = step + 1
+            if ckpt_root is not None and (done % config.checkpoint_every == 0 or done == total):
+                save_checkpoint(done)
+    finally:
+        bar.close()
+        model.set_training(False)
+    return TrainSummary(
+        steps=total,
+        total_steps=total,
+        resumed_from=start,
+        losses=tuple(losses),
+        target_tokens=tokens,
+        seconds=time.perf_counter() - t0,
+        checkpoint_dir=None if ckpt_root is None else str(ckpt_root),
+    )

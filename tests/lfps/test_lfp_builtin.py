@@ -1,0 +1,140 @@
+"""The built-in LFP honours the seam's contract and learns what it is taught.
+
+A narrow model (d = 32) keeps these fast on one thread; the contract does not depend on width.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from vlasteer.language_policy import LanguageDataset
+from vlasteer.language_policy import LanguagePolicy
+from vlasteer.language_policy import TrainConfig
+from vlasteer.language_policy import load
+from vlasteer.lfps.builtin import BuiltinLFP
+from vlasteer.lfps.builtin import BuiltinLFPConfig
+
+SMALL = BuiltinLFPConfig(
+    d_model=32,
+    num_heads=2,
+    encoder_layers=1,
+    decoder_layers=1,
+    ff_dim=64,
+    image_size=32,
+    max_target_tokens=12,
+    dropout=0.0,
+)
+TASK = "put the green cube in the blue basket"
+TARGETS = ("pick up the green cube", "put the green cube in the blue basket")
+
+
+def cue_dataset(n: int = 16, size: int = 32) -> LanguageDataset:
+    """Images whose brightness says which subtask is under way, the way a scene's state would."""
+    rng = np.random.default_rng(0)
+    phase = np.arange(n) % 2
+    agent = rng.integers(0, 40, (n, size, size, 3), dtype=np.uint8) + (phase * 200)[
+        :, None, None, None
+    ].astype(np.uint8)
+    wrist = rng.integers(0, 256, (n, size, size, 3), dtype=np.uint8)
+    return LanguageDataset(agent, wrist, [TASK] * n, [TARGETS[p] for p in phase])
+
+
+@pytest.fixture(scope="module")
+def trained() -> tuple[BuiltinLFP, LanguageDataset, tuple[float, ...]]:
+    ds = cue_dataset()
+    lfp = BuiltinLFP(SMALL)
+    summary = lfp.train(ds, TrainConfig(learning_rate=3e-3, batch_size=8, epochs=40), progress=False)
+    return lfp, ds, summary.losses
+
+
+def test_untrained_generate_is_one_clean_line_per_row_and_greedy():
+    lfp = BuiltinLFP(SMALL)
+    assert isinstance(lfp, LanguagePolicy)
+    ds = cue_dataset(3)
+    obs = ds.observations([0, 1, 2])
+    out = lfp.generate(obs, ["task one", "task_two\nwith a newline", TASK])
+    assert len(out) == 3
+    for line in out:
+        assert isinstance(line, str)
+        assert "\n" not in line
+        assert "_" not in line
+        assert line == line.strip()
+    assert lfp.generate(obs, ["task one", "task_two\nwith a newline", TASK]) == out
+    assert lfp.generate({k: v[:0] for k, v in obs.items()}, []) == []
+
+
+def test_features_are_b_by_d_float32_and_deterministic():
+    lfp = BuiltinLFP(SMALL)
+    ds = cue_dataset(4)
+    f = lfp.features(ds.observations(range(4)), list(ds.task))
+    assert f.shape == (4, SMALL.d_model)
+    assert f.dtype == np.float32
+    assert np.isfinite(f).all()
+    np.testing.assert_array_equal(f, lfp.features(ds.observations(range(4)), list(ds.task)))
+    # the feature reads the observation: different images give different vectors
+    assert not np.allclose(f[0], f[1])
+
+
+@pytest.mark.slow
+def test_training_makes_loss_fall_and_teaches_the_narration(trained):
+    lfp, ds, losses = trained
+    assert np.mean(losses[-5:]) < 0.25 * np.mean(losses[:5])
+    out = lfp.generate(ds.observations(range(4)), list(ds.task[:4]))
+    assert out == [ds.target[i] for i in range(4)]  # uncased WordPiece; these targets are lowercase
+
+
+@pytest.mark.slow
+def test_save_then_load_gives_identical_outputs(trained, tmp_path):
+    lfp, ds, _ = trained
+    obs, tasks = ds.observations(range(6)), list(ds.task[:6])
+    lfp.save(tmp_path / "lfp")
+    back = load(tmp_path / "lfp", device="cpu")
+    assert isinstance(back, BuiltinLFP)
+    assert back.generate(obs, tasks) == lfp.generate(obs, tasks)
+    np.testing.assert_array_equal(back.features(obs, tasks), lfp.features(obs, tasks))
+
+
+def test_resumed_training_matches_uninterrupted(tmp_path):
+    ds = cue_dataset(8)
+    cfg = TrainConfig(learning_rate=1e-3, batch_size=4, max_steps=2, checkpoint_every=1)
+    ref = BuiltinLFP(SMALL)
+    ref.train(ds, cfg, progress=False)
+
+    first = BuiltinLFP(SMALL)
+    first.train(ds, TrainConfig(**{**cfg.__dict__, "max_steps": 1}), checkpoint_dir=tmp_path, progress=False)
+    again = BuiltinLFP(SMALL)
+    summary = again.train(ds, cfg, checkpoint_dir=tmp_path, progress=False)
+    assert summary.resumed_from == 1
+    assert summary.steps == 2
+    obs = ds.observations(range(4))
+    np.testing.assert_array_equal(
+        again.features(obs, list(ds.task[:4])), ref.features(obs, list(ds.task[:4]))
+    )
+
+
+def test_rows_are_independent_of_batch_and_images_are_resized():
+    lfp = BuiltinLFP(SMALL)
+    ds = cue_dataset(4, size=48)  # not image_size: resized inside
+    obs = ds.observations(range(4))
+    together = lfp.features(obs, list(ds.task))
+    alone = lfp.features(ds.observations([2]), [ds.task[2]])
+    np.testing.assert_allclose(alone[0], together[2], atol=1e-5)
+
+
+@pytest.mark.slow
+def test_copy_mechanism_names_an_object_it_never_said_in_training():
+    # trained on six colours, asked about a seventh: only copying from the task can say "pink"
+    colours = ["red", "green", "blue", "yellow", "orange", "purple"]
+    rng = np.random.default_rng(0)
+    n = 24
+    img = rng.integers(0, 256, (n, 32, 32, 3), dtype=np.uint8)
+    tasks = [f"put the {colours[i % 6]} cube in the basket" for i in range(n)]
+    targets = [f"grasp the {colours[i % 6]} cube" for i in range(n)]
+    ds = LanguageDataset(img, img, tasks, targets)
+    lfp = BuiltinLFP(dataclasses.replace(SMALL, copy=True))
+    lfp.train(ds, TrainConfig(learning_rate=3e-3, batch_size=8, epochs=20), progress=False)
+    obs = ds.observations([0])
+    assert lfp.generate(obs, ["put the pink cube in the basket"]) == ["grasp the pink cube"]
