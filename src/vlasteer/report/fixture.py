@@ -1,0 +1,413 @@
+"""A synthetic run directory for exercising the report: E1 ... E8 plus a small episode store with frames.
+
+    from vlasteer.report.fixture import write_fixture
+    write_fixture("runs/example")                      # numbers shaped like the paper's
+    write_fixture("runs/flipped", variant="flipped")   # the method loses: every claim should fail
+
+``vlasteer report --example DIR`` writes one and renders it. The numbers are **made up** (binomial
+draws around rates shaped like the paper's tables), every experiment says so in its notes, and the
+report prints a banner; nothing here is a measurement. It exists so the report, its plots and its
+claim rules can be tested and looked at before (and independently of) a real pipeline run, and it is
+the reference for the ``series`` layout described in ``docs/report.md``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from vlasteer.errors import ConfigError
+from vlasteer.results import Cell
+from vlasteer.results import Experiment
+from vlasteer.results import Table
+
+EXPERIMENT_IDS = ("E1", "E2", "E3", "E4", "E5", "E6", "E7", "E8")
+VARIANTS = ("paper", "flipped")
+FIXTURE_NOTE = (
+    "SYNTHETIC FIXTURE: these numbers are made up to exercise the report; they are not a measurement."
+)
+
+CONDITIONS = {
+    "viewpoint": "LFP train env (ID)",
+    "viewpoint_distractors": "ID scene, OOD distractors",
+    "nominal": "OOD scene, ID distractors",
+    "distractors": "OOD scene, OOD distractors",
+}
+E1_METHODS = ("VLA", "VLA-SFT", "Base", "SFT", "RFT", "CP")
+TRAIN_TASKS = ("cube_sort", "cube_mug", "marker_block", "microwave", "can_basket", "mug_plate", "bowl_drawer")
+COMPOSE_TASKS = (
+    "cube_sort_swap",
+    "cube_sort_reverse",
+    "mug_then_cube",
+    "marker_bowl",
+    "yellow_mug_plate",
+    "white_bowl_drawer",
+)
+
+# Success rates shaped like the paper's Table "baselines by visual perturbation" (rows: conditions).
+_E1_RATES = {
+    "viewpoint": (0.51, 0.61, 0.53, 0.55, 0.64, 0.64),
+    "viewpoint_distractors": (0.47, 0.51, 0.46, 0.47, 0.55, 0.54),
+    "nominal": (0.80, 0.76, 0.80, 0.77, 0.81, 0.83),
+    "distractors": (0.70, 0.62, 0.69, 0.62, 0.69, 0.72),
+}
+
+
+def _cell(rng: np.random.Generator, p: float, n: int) -> Cell:
+    return Cell.success_rate(int(rng.binomial(n, min(max(p, 0.0), 1.0))), n)
+
+
+def _swap(rates: dict[str, float], a: str, b: str) -> dict[str, float]:
+    out = dict(rates)
+    out[a], out[b] = rates[b], rates[a]
+    return out
+
+
+def e1(rng: np.random.Generator, flipped: bool, n: int = 350) -> Experiment:
+    success: dict[str, dict[str, Cell]] = {m: {} for m in E1_METHODS}
+    for cond, rates in _E1_RATES.items():
+        by_method = dict(zip(E1_METHODS, rates, strict=False))
+        if flipped:  # steering now hurts: RFT and CP trade places with VLA
+            by_method = {**by_method, "RFT": rates[0] - 0.08, "CP": rates[0] - 0.05, "VLA": rates[4]}
+        for m in E1_METHODS:
+            success[m][cond] = _cell(rng, by_method[m], n)
+    rows = tuple((c, role, *(success[m][c] for m in E1_METHODS)) for c, role in CONDITIONS.items())
+    table = Table(
+        "Success rate (%) by visual condition, pooled over tasks and semantic perturbations",
+        ("Condition", "Role", *E1_METHODS),
+        rows,
+        caption="ID/OOD relative to the LFP's training scene (viewpoint). ± one standard error.",
+    )
+    return Experiment(
+        "E1",
+        "Baselines by visual condition",
+        (table,),
+        {"success": success, "id_conditions": ["viewpoint"], "conditions": list(CONDITIONS)},
+        (FIXTURE_NOTE, f"{n} rollouts per cell: 7 tasks x 5 instructions x 10 seeds."),
+    )
+
+
+def e2(rng: np.random.Generator, flipped: bool, n: int = 50) -> Experiment:
+    base = np.linspace(0.7, 0.05, len(COMPOSE_TASKS))
+    gain = (-0.08 if flipped else 0.15) * np.ones_like(base)
+    rates = {"VLA": base, "VLA-SFT": base - 0.03, "RFT": np.clip(base + gain, 0, 1)}
+    success = {
+        m: {t: _cell(rng, float(p), n) for t, p in zip(COMPOSE_TASKS, r, strict=False)}
+        for m, r in rates.items()
+    }
+    table = Table(
+        "Compose tasks: success rate (%) per task",
+        ("Method", *COMPOSE_TASKS),
+        tuple((m, *(success[m][t] for t in COMPOSE_TASKS)) for m in rates),
+    )
+    return Experiment("E2", "Novel task composition", (table,), {"success": success}, (FIXTURE_NOTE,))
+
+
+def e3(rng: np.random.Generator, flipped: bool, n: int = 300) -> Experiment:
+    settings = {"nominal": 0.0, "visual": -0.08, "semantic": -0.05}
+    curves = {
+        "RFT": {10: 0.60, 30: 0.64, 50: 0.67},
+        "VLA-SFT": {10: 0.52, 30: 0.56, 50: 0.57},
+    }
+    if flipped:
+        curves = {"RFT": curves["VLA-SFT"], "VLA-SFT": {k: v + 0.06 for k, v in curves["RFT"].items()}}
+    scaling = {
+        m: {
+            s: [{"rollouts": k, **_cell(rng, p + off, n).__dict__} for k, p in c.items()]
+            for s, off in settings.items()
+        }
+        for m, c in curves.items()
+    }
+    rows = tuple(
+        (m, s, *(Cell(**{k: v for k, v in p.items() if k != "rollouts"}) for p in pts))
+        for m, by in scaling.items()
+        for s, pts in by.items()
+    )
+    table = Table(
+        "Success rate (%) against successful on-policy rollouts used for fine-tuning",
+        ("Method", "Setting", "10", "30", "50"),
+        rows,
+    )
+    return Experiment("E3", "Data scaling", (table,), {"scaling": scaling}, (FIXTURE_NOTE,))
+
+
+def e4(rng: np.random.Generator, flipped: bool, n: int = 2000) -> Experiment:
+    alpha = 0.1
+    succ = {"NR": 0.71, "RFT": 0.75, "CP": 0.76}
+    if flipped:
+        succ = {"NR": 0.76, "RFT": 0.73, "CP": 0.70}
+    success = {m: _cell(rng, p, n) for m, p in succ.items()}
+    # Confusion counts over 400 calibration-test episodes, shaped like the paper's Table "confusion".
+    helpful, harmful = 228, 172
+    rates = {"RFT": (0.70, 0.39), "CP": (0.68, 0.09 if not flipped else 0.24)}
+    confusion = {}
+    for m, (tpr, fpr) in rates.items():
+        tp = int(rng.binomial(helpful, tpr))
+        fp = int(rng.binomial(harmful, fpr))
+        confusion[m] = {"tp": tp, "fn": helpful - tp, "fp": fp, "tn": harmful - fp}
+    sweep = []
+    for a in np.arange(0.05, 0.401, 0.05):
+        level = a * (1.9 if flipped else 0.92)
+        fprs = np.clip(rng.normal(level, 0.02 + 0.05 * a, size=5), 0, 1)
+        sweep.append(
+            {
+                "alpha": round(float(a), 2),
+                "fpr_mean": float(fprs.mean()),
+                "fpr_se": float(fprs.std(ddof=1) / math.sqrt(5)),
+                "fprs": fprs.tolist(),
+                "tpr_mean": float(min(1.0, 0.45 + 1.2 * a)),
+                "refusal_mean": float(max(0.0, 0.75 - a)),
+                "n_splits": 5,
+                "never_steers": 0,
+            }
+        )
+
+    def rate(c: dict[str, int], num: str, den: Sequence[str]) -> float:
+        return c[num] / sum(c[k] for k in den)
+
+    conf_rows = []
+    for m, c in confusion.items():
+        total = sum(c.values())
+        conf_rows.append(
+            (
+                m,
+                (c["tp"] + c["tn"]) / total,
+                rate(c, "tp", ("tp", "fn")),
+                rate(c, "fp", ("fp", "tn")),
+                rate(c, "tn", ("fp", "tn")),
+                rate(c, "fn", ("tp", "fn")),
+                (c["tn"] + c["fn"]) / total,
+            )
+        )
+    fpr = {"NR": 1.0, **{m: r[3] for m, r in zip(confusion, conf_rows, strict=False)}}
+    tables = (
+        Table(
+            "Success with and without refusal (%)",
+            ("Method", "Success", "FPR"),
+            tuple((m, success[m], fpr[m]) for m in success),
+        ),
+        Table(
+            f"Confusion matrix of the language interventions (α = {alpha})",
+            ("Method", "Accuracy", "TPR", "FPR", "TNR", "FNR", "Refusal rate"),
+            tuple(conf_rows),
+        ),
+        Table(
+            "α sweep over 5 random calibration/test splits",
+            ("Target α", "Empirical FPR", "TPR", "Refusal rate"),
+            tuple(
+                (f"{r['alpha']:.2f}", Cell(r["fpr_mean"], r["fpr_se"], 5), r["tpr_mean"], r["refusal_mean"])
+                for r in sweep
+            ),
+        ),
+    )
+    series = {"success": success, "fpr": fpr, "confusion": confusion, "alpha_sweep": sweep, "alpha": alpha}
+    return Experiment("E4", "Refusal and conformal calibration", tables, series, (FIXTURE_NOTE,))
+
+
+def e5(rng: np.random.Generator, flipped: bool, n: int = 2000) -> Experiment:
+    rates = {"open_loop": 0.713, "phrase": 0.704, "trajectory": 0.75}
+    if flipped:
+        rates = {"open_loop": 0.75, "phrase": 0.74, "trajectory": 0.70}
+    refusal = {"open_loop": 0.435, "phrase": 0.459, "trajectory": 0.434}
+    success = {k: _cell(rng, p, n) for k, p in rates.items()}
+    labels = {"open_loop": "OL (static rewrite)", "phrase": "Phrase (CL)", "trajectory": "Traj. (CL)"}
+    table = Table(
+        "Search ablations: success and refusal rate (%)",
+        ("Method", "SR", "Refusal"),
+        tuple((labels[k], success[k], refusal[k]) for k in rates),
+        caption="OL: open loop; CL: closed loop.",
+    )
+    return Experiment(
+        "E5", "Search ablations", (table,), {"success": success, "refusal": refusal}, (FIXTURE_NOTE,)
+    )
+
+
+def e6(rng: np.random.Generator) -> Experiment:
+    rows = [
+        {"config": "VLA only", "mode": "sync", "vla_ms": 6.1, "lfp_ms": 0.0},
+        {"config": "VLA ∘ LFP", "mode": "sync", "vla_ms": 6.4, "lfp_ms": 21.0},
+        {"config": "VLA ∘ LFP", "mode": "async", "vla_ms": 6.5, "lfp_ms": 1.2},
+    ]
+    for r in rows:
+        r["vla_ms_se"] = float(abs(rng.normal(0.15, 0.03)))
+        r["lfp_ms_se"] = float(abs(rng.normal(0.4, 0.1))) if r["lfp_ms"] else 0.0
+        r["total_ms"] = r["vla_ms"] + r["lfp_ms"]
+        r["total_ms_se"] = math.hypot(r["vla_ms_se"], r["lfp_ms_se"])
+        r["replan_hz"] = 1000.0 / r["total_ms"]
+        r["n"] = 50
+    table = Table(
+        "Latency per replanning step (ms)",
+        ("Config", "VLA (ms)", "LFP (ms)", "Total (ms)", "Replan Hz"),
+        tuple(
+            (
+                f"{r['config']} ({r['mode']})",
+                Cell(r["vla_ms"], r["vla_ms_se"], 50),
+                Cell(r["lfp_ms"], r["lfp_ms_se"], 50) if r["lfp_ms"] else "—",
+                Cell(r["total_ms"], r["total_ms_se"], 50),
+                round(r["replan_hz"], 1),
+            )
+            for r in rows
+        ),
+        percent=False,
+        caption="50 replanning steps; each covers 5 control steps at 20 Hz.",
+    )
+    return Experiment("E6", "Inference latency", (table,), {"latency": rows}, (FIXTURE_NOTE,))
+
+
+def e7(rng: np.random.Generator, flipped: bool) -> Experiment:
+    methods = ("VLA", "SFT", "RFT")
+    length: dict[str, dict[str, Cell]] = {m: {} for m in methods}
+    for i, task in enumerate(TRAIN_TASKS[:4]):
+        base = 140.0 + 15 * i
+        means = {"VLA": base, "SFT": base * 0.93, "RFT": base * (1.08 if flipped else 0.85)}
+        for m in methods:
+            x = rng.normal(means[m], 20.0, size=40)
+            length[m][task] = Cell(float(x.mean()), float(x.std(ddof=1) / math.sqrt(40)), 40)
+    table = Table(
+        "Mean length of successful trajectories (control steps), nominal instruction",
+        ("Task", *methods),
+        tuple((t, *(length[m][t] for m in methods)) for t in length["VLA"]),
+        percent=False,
+    )
+    return Experiment("E7", "Successful trajectory length", (table,), {"length": length}, (FIXTURE_NOTE,))
+
+
+def e8(rng: np.random.Generator) -> Experiment:
+    points = []
+    for scenario, hit_sh, hit_lucb in (("wide", 0.80, 0.80), ("narrow", 0.55, 0.57)):
+        points.append(
+            {
+                "scenario": scenario,
+                "method": "successive halving",
+                "spent": 1000.0,
+                "spent_se": 0.0,
+                "hit": hit_sh,
+            }
+        )
+        points.append(
+            {
+                "scenario": scenario,
+                "method": "successive halving (half budget)",
+                "spent": 496.0,
+                "spent_se": 0.0,
+                "hit": hit_sh - 0.05,
+            }
+        )
+        points.append(
+            {
+                "scenario": scenario,
+                "method": "lucb (adaptive)",
+                "spent": float(rng.normal(470, 10)),
+                "spent_se": 4.0,
+                "hit": hit_lucb,
+            }
+        )
+    for p in points:
+        p["hit_se"] = math.sqrt(p["hit"] * (1 - p["hit"]) / 300)
+    table = Table(
+        "Rollouts spent against P(best candidate chosen), 16 candidates, 300 repetitions",
+        ("Method", "Scenario", "Rollouts", "P(best)"),
+        tuple(
+            (
+                p["method"],
+                p["scenario"],
+                Cell(p["spent"], p["spent_se"], 300),
+                Cell(p["hit"], p["hit_se"], 300),
+            )
+            for p in points
+        ),
+        percent=False,
+    )
+    return Experiment("E8", "Search efficiency", (table,), {"points": points}, (FIXTURE_NOTE,))
+
+
+def _frames(rng: np.random.Generator, steps: int, success: bool, size: int = 64) -> np.ndarray:
+    """(R, S, S, 3) uint8: a grey gripper carrying a green cube towards a blue basket (or missing it)."""
+    frames = np.zeros((steps, size, size, 3), np.uint8)
+    frames[:] = (176, 140, 100)
+    start, goal = np.array([12.0, 46.0]), np.array([48.0, 16.0])
+    if not success:
+        goal = goal + rng.normal(0, 1, 2) * 4 + np.array([-22.0, 20.0])
+    for t in range(steps):
+        f = frames[t]
+        f[8:26, 40:58] = (60, 90, 200)  # basket
+        pos = start + (goal - start) * min(1.0, t / max(1, steps - 3))
+        y, x = (round(v) for v in pos)
+        f[max(0, y - 4) : y + 4, max(0, x - 4) : x + 4] = (40, 170, 60)
+        f[max(0, y - 7) : y - 4, max(0, x - 6) : x + 6] = (90, 90, 90)
+    return frames
+
+
+def write_media(run_dir: Path, rng: np.random.Generator) -> None:
+    """A small episode store: base and steered episodes of the same specs, one of them refused."""
+    from vlasteer.environment import EpisodeSpec
+    from vlasteer.rollout import EpisodeResult
+    from vlasteer.store import EpisodeStore
+
+    cases = [  # (task, seed, base success, steered success, gate)
+        ("cube_sort", 0, False, True, True),
+        ("cube_mug", 1, True, True, True),
+        ("microwave", 2, True, True, False),
+    ]
+    with EpisodeStore(run_dir / "store") as store:
+        for i, (task, seed, base_ok, steer_ok, gate) in enumerate(cases):
+            spec = EpisodeSpec(task, "viewpoint", seed, "nominal")
+            instruction = f"do the {task.replace('_', ' ')} task"
+            for job, ok, g, prompt in (
+                ("evaluate/VLA", base_ok, None, instruction),
+                ("evaluate/CP", steer_ok, gate, "pick up the green cube" if gate else instruction),
+            ):
+                frames = _frames(rng, 12, ok)
+                result = EpisodeResult(
+                    index=i,
+                    spec=spec,
+                    instruction=instruction,
+                    success=ok,
+                    length=60,
+                    prompts=[prompt] * 12,
+                    vla_ms=[6.0] * 12,
+                    lfp_ms=[0.0 if g is None else 20.0] * 12,
+                    env_ms=[1.0] * 12,
+                    gate=g,
+                    replan_steps=5,
+                    frames=frames,
+                )
+                store.append(job, result)
+
+
+def write_fixture(
+    run_dir: str | Path,
+    *,
+    variant: str = "paper",
+    experiments: Sequence[str] = EXPERIMENT_IDS,
+    media: bool = True,
+    seed: int = 0,
+) -> Path:
+    """Write ``<run_dir>/metrics/E*.json`` (the chosen ``experiments``) and, with ``media``, a store."""
+    if variant not in VARIANTS:
+        raise ConfigError(f"variant must be one of {VARIANTS}, got {variant!r}")
+    unknown = set(experiments) - set(EXPERIMENT_IDS)
+    if unknown:
+        raise ConfigError(f"experiments must be among {EXPERIMENT_IDS}, got {sorted(unknown)}")
+    run_dir = Path(run_dir)
+    rng = np.random.default_rng(seed)
+    flipped = variant == "flipped"
+    builders = {
+        "E1": lambda: e1(rng, flipped),
+        "E2": lambda: e2(rng, flipped),
+        "E3": lambda: e3(rng, flipped),
+        "E4": lambda: e4(rng, flipped),
+        "E5": lambda: e5(rng, flipped),
+        "E6": lambda: e6(rng),
+        "E7": lambda: e7(rng, flipped),
+        "E8": lambda: e8(rng),
+    }
+    for eid in experiments:
+        builders[eid]().save(run_dir)
+    if media:
+        write_media(run_dir, rng)
+    (run_dir / "FIXTURE").write_text(FIXTURE_NOTE + "\n")
+    return run_dir
