@@ -141,7 +141,9 @@ def test_serves_the_builtin_vla_end_to_end():
             again = client.infer(obs, prompts, seeds)
         local = vla.infer(obs, prompts, seeds)
     assert remote.shape == (2, meta.action_horizon, meta.action_dim)
-    np.testing.assert_array_equal(remote, again)  # seeded sampling is reproducible over the wire
+    # Seeded sampling is reproducible over the wire. Not bit for bit: the server's micro-batching may
+    # group the two requests differently, and the VLA's rows are batch-independent only to float rounding.
+    np.testing.assert_allclose(remote, again, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(remote, local, rtol=1e-4, atol=1e-5)  # and equals in-process inference
 
 
