@@ -16,7 +16,7 @@ from vlasteer.errors import check_name
 # command -> (module with main(argv), one-line summary)
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("vlasteer.demo", "run the method end to end on the built-in tabletop and write a report"),
-    "render": ("vlasteer.envs.tabletop.render_sheet", "write a picture of every task and condition"),
+    "render": ("vlasteer.render", "write a picture of every task and condition (--env tabletop|libero)"),
     "serve-vla": (
         "vlasteer.serve_vla",
         "serve the built-in VLA (or any VLA) over the openpi websocket protocol",
@@ -27,7 +27,22 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "measure the built-in VLA per task under prompts and scenes",
     ),
     "sft": ("vlasteer.sft", "narrated fine-tuning: train the language feedback policy on D_nar"),
-    "export-lerobot": ("vlasteer.lerobot_export", "export successful stored episodes as a LeRobot v2.1 dataset"),
+    "proxy": ("vlasteer.proxy", "steering proxy between an openpi robot client and an openpi policy server"),
+    "narrate": ("vlasteer.phases.narrate", "D_exp base-VLA rollouts, narrated into D_nar"),
+    "search": ("vlasteer.phases.search", "interactive language search per (task, context): Δ̂ and ℓ*"),
+    "rft": ("vlasteer.phases.rft", "rejection fine-tuning of the LFP on successful rollouts of ℓ*"),
+    "fit-head": ("vlasteer.phases.fit_head", "fit the improvement head ψ on D_Δ"),
+    "calibrate": ("vlasteer.phases.calibrate", "conformal steering threshold on held-out perturbations"),
+    "evaluate": (
+        "vlasteer.phases.evaluate",
+        "every method on identical seeds; experiments E1, E2, E4, E7, E8",
+    ),
+    "pipeline": ("vlasteer.phases.pipeline", "run every stage in order, resumably"),
+    "export-lerobot": (
+        "vlasteer.lerobot_export",
+        "export successful stored episodes as a LeRobot v2.1 dataset",
+    ),
+    "report": ("vlasteer.report", "rebuild a run's report and claim verdicts from stored results"),
 }
 
 

@@ -1,10 +1,15 @@
-"""``vlasteer demo``: for now, the scripted expert on every tabletop task, with videos.
+"""``vlasteer demo``: the whole method on the built-in tabletop, ending with a report.
 
-    vlasteer demo                                  # runs/demo: expert_success.json, videos/*.mp4
-    vlasteer demo --episodes 20 --condition viewpoint --out runs/demo_vp
+    vlasteer demo                         # the `demo` preset into runs/demo (about 20 minutes on 2 CPU cores)
+    vlasteer demo --quick                 # the `quick` preset into runs/quick (a few minutes; what CI runs)
+    vlasteer demo --run runs/mine --evaluate.rollouts 20     # any pipeline flag works here too
 
-Prints the expert's success rate per task (with its standard error) and writes one video per task
-(agent and wrist views side by side). Later issues grow this command into the full pipeline.
+First the scripted expert runs a couple of episodes of every task (``RUN/expert/expert_success.json``,
+a sanity check of the benchmark, seconds), then ``vlasteer pipeline`` with the preset: D_exp, narrate,
+sft, search, rft, fit-head, calibrate, evaluate, report. Every stage resumes: kill it and run the same
+command again. It ends by printing where the report is.
+
+``run_expert_demo`` (the scripted expert on every task, with videos) is still here for ``--expert-only``.
 """
 
 from __future__ import annotations
@@ -111,7 +116,42 @@ def run_expert_demo(config: DemoConfig) -> dict:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    config = parse(DemoConfig, argv, prog="vlasteer demo", description=__doc__.split("\n\n")[0])
+    argv = list(argv or [])
+    if "--expert-only" in argv:
+        argv.remove("--expert-only")
+        return _expert_main(argv)
+    quick = "--quick" in argv
+    argv = [a for a in argv if a != "--quick"]
+    preset = "quick" if quick else "demo"
+    if not any(a.startswith("--preset") for a in argv):
+        argv = ["--preset", preset, *argv]
+    from vlasteer.phases.pipeline import run_pipeline
+    from vlasteer.phases.rundir import open_run
+    from vlasteer.phases.rundir import stage_config
+
+    cfg = stage_config(argv, "vlasteer demo", __doc__.split("\n\n")[0], require_run=False)
+    run = open_run(cfg)
+    expert = run.path("expert", "expert_success.json")
+    if not expert.is_file():
+        report = run_expert_demo(
+            DemoConfig(
+                out=run.path("expert"), episodes=2, condition=cfg.exp.condition, videos=False, seed=cfg.seed
+            )
+        )
+        print(
+            f"[0/9] scripted expert sanity check: success {report['overall_success_rate']:.2f} over every task"
+        )
+    run_pipeline(run)
+    html = run.path("report", "report.html")
+    if html.is_file():
+        print(f"\nvlasteer demo: the report is {html} (markdown: {run.path('report', 'report.md')})")
+    else:
+        print(f"\nvlasteer demo: the experiments are in {run.path('metrics')} (no HTML report was written)")
+    return 0
+
+
+def _expert_main(argv: Sequence[str]) -> int:
+    config = parse(DemoConfig, argv, prog="vlasteer demo --expert-only", description=__doc__.split("\n\n")[0])
     report = run_expert_demo(config)
     print(f"\nScripted expert (noise {config.noise}) on the tabletop, condition {config.condition!r}:")
     print(f"{'task':<20} {'split':<8} {'success':>14} {'steps':>7}")

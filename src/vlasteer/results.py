@@ -84,7 +84,9 @@ class Experiment:
             )
             for t in data.get("tables", [])
         )
-        return Experiment(data["id"], data["title"], tables, data.get("series", {}), tuple(data.get("notes", [])))
+        return Experiment(
+            data["id"], data["title"], tables, data.get("series", {}), tuple(data.get("notes", []))
+        )
 
 
 def load_experiments(run_dir: str | Path, ids: Sequence[str] | None = None) -> dict[str, Experiment]:
@@ -96,5 +98,7 @@ def load_experiments(run_dir: str | Path, ids: Sequence[str] | None = None) -> d
 def _cell(value: Any) -> Any:
     if isinstance(value, dict) and set(value) >= {"mean", "se"}:
         mean = value["mean"]
-        return Cell(math.nan if mean is None else float(mean), float(value["se"] or 0.0), int(value.get("n", 0)))
+        return Cell(
+            math.nan if mean is None else float(mean), float(value["se"] or 0.0), int(value.get("n", 0))
+        )
     return value

@@ -89,10 +89,11 @@ def test_render_command_writes_the_contact_sheet(tmp_path):
 
 
 @pytest.mark.slow
-def test_demo_command_prints_per_task_success_and_writes_videos(tmp_path, capsys):
+def test_expert_demo_prints_per_task_success_and_writes_videos(tmp_path, capsys):
+    """`vlasteer demo --expert-only`: the scripted expert on every task, with videos (the full demo is the pipeline)."""
     from vlasteer.cli import main
 
-    args = ["demo", "--out", str(tmp_path), "--episodes", "2", "--video-format", "gif"]
+    args = ["demo", "--expert-only", "--out", str(tmp_path), "--episodes", "2", "--video-format", "gif"]
     assert main([*args, "--tasks", "cube_sort", "microwave"]) == 0
     printed = capsys.readouterr().out
     assert "cube_sort" in printed

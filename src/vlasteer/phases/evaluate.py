@@ -1,0 +1,631 @@
+"""``vlasteer evaluate --run DIR``: every method on identical seeds, written as experiments E1, E2, E4, E7, E8.
+
+    vlasteer evaluate --run runs/x
+    vlasteer evaluate --run runs/x --evaluate.rollouts 50 --evaluate.methods vla sft rft cp
+
+Methods (``evaluate.methods``): ``vla`` (task instruction), ``base`` (the untuned LFP zero-shot, closed
+loop), ``sft`` (π^SFT closed loop), ``rft`` (π^RFT gated at ψ ≥ 0), ``cp`` (π^RFT gated at the calibrated
+q̂), ``nr`` (π^RFT, never refuses) and ``vla_sft`` (not built yet for the built-in VLA: it is skipped and
+the experiment notes say so). Every method runs the same episode specs (seed S + i per combination), so
+the comparison is paired. Combinations: ``evaluate.conditions`` × ``evaluate.perturbations`` × training
+tasks, plus Compose tasks in ``evaluate.compose_condition`` (E2). ID and OOD are relative to the LFP's
+training scene (``exp.condition``), as in the paper.
+
+Written to ``RUN/metrics/`` (``vlasteer.results.Experiment``; the series keys are in docs/pipeline.md):
+E1 success by condition, perturbation and task; E2 Compose; E4 refusal (NR/RFT/CP success, confusion
+matrices, the α sweep over random calibration/test splits, success against FPR); E7 mean length of
+successful episodes; E8 search efficiency (this run's search plus the synthetic benchmark if present).
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import sys
+import time
+import warnings
+from collections.abc import Sequence
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vlasteer.environment import EpisodeSpec
+from vlasteer.phases.fit_head import psi
+from vlasteer.phases.rundir import RunDir
+from vlasteer.phases.rundir import header
+from vlasteer.phases.rundir import open_run
+from vlasteer.phases.rundir import require
+from vlasteer.phases.rundir import stage_config
+from vlasteer.phases.rundir import stage_seed
+from vlasteer.results import Cell
+from vlasteer.results import Experiment
+from vlasteer.results import Table
+
+LABELS = {
+    "vla": "VLA",
+    "vla_sft": "VLA-SFT",
+    "base": "Base",
+    "sft": "SFT",
+    "rft": "RFT",
+    "cp": "CP",
+    "nr": "NR",
+}
+NOT_BUILT: dict[str, str] = {}
+"""Methods listed in a config that this backend cannot build yet (skipped, with the reason in E1's notes)."""
+
+
+def source_factory(run: RunDir, method: str):
+    from vlasteer.language_sources import TaskInstruction
+    from vlasteer.phases.factories import closed_loop
+    from vlasteer.phases.factories import steered
+
+    d = run.config.device
+    if method in ("vla", "vla_sft"):
+        return TaskInstruction
+    if method == "base":
+        from vlasteer.phases.pipeline import ensure_base
+
+        return partial(closed_loop, str(ensure_base(run)), d)
+    if method == "sft":
+        return partial(closed_loop, str(require(run.checkpoint("sft"), "sft")), d)
+    rft = str(require(run.checkpoint("rft"), "rft"))
+    head = str(require(run.head_path, "fit-head"))
+    if method == "rft":
+        return partial(steered, rft, head, 0.0, d)
+    if method == "cp":
+        return partial(steered, rft, head, str(require(run.threshold_path, "calibrate")), d)
+    if method == "nr":
+        return partial(steered, rft, head, -math.inf, d)
+    raise ValueError(method)
+
+
+def _combos(run: RunDir) -> tuple[list[tuple[str, str, str]], list[tuple[str, str, str]]]:
+    e = run.config.evaluate
+    main = list(itertools.product(e.conditions, e.perturbations, run.config.exp.tasks))
+    compose = [(e.compose_condition, "nominal", t) for t in e.compose_tasks]
+    return main, compose
+
+
+def rollouts(run: RunDir) -> dict[tuple[str, str, str, str], list[Any]]:
+    """(method, condition, perturbation, task) -> results, for every method and combination (stored)."""
+    from vlasteer.executor import Job
+    from vlasteer.rollout import RolloutConfig
+
+    c, e = run.config, run.config.evaluate
+    first = stage_seed("evaluate", c.seed)
+    main, compose = _combos(run)
+    plan = [(m, combo, e.rollouts) for m in e.methods if m not in NOT_BUILT for combo in main]
+    plan += [
+        (m, combo, e.compose_rollouts) for m in e.compose_methods if m not in NOT_BUILT for combo in compose
+    ]
+    rollout = RolloutConfig(progress=False, rng_seed=c.seed)
+    vlas = {m: run.vla_factory() for m, _, _ in plan}
+    if "vla_sft" in vlas:
+        from vlasteer.phases.factories import builtin_vla
+        from vlasteer.phases.vla_sft import train_vla_sft
+
+        vlas["vla_sft"] = partial(builtin_vla, str(train_vla_sft(run)))
+    jobs = [
+        Job(
+            name=f"eval/{m}/{cond}/{pert}/{task}",
+            env=run.env_factory(),
+            vla=vlas[m],
+            source=source_factory(run, m),
+            specs=tuple(EpisodeSpec(task, cond, first + i, pert) for i in range(n)),
+            rollout=rollout,
+            meta={"stage": "evaluate", "method": m},
+        )
+        for m, (cond, pert, task), n in plan
+    ]
+    results = run.run_jobs(jobs)
+    return {(m, *combo): rs for (m, combo, _), rs in zip(plan, results, strict=True)}
+
+
+def _cell(results: Sequence[Any]) -> Cell:
+    ok = [r for r in results if r.ok]
+    return Cell.success_rate(sum(r.success for r in ok), len(ok))
+
+
+def _pool(res: dict, method: str, **where: str) -> list[Any]:
+    keys = ("condition", "perturbation", "task")
+    out = []
+    for (m, *combo), rs in res.items():
+        if m == method and all(combo[keys.index(k)] == v for k, v in where.items()):
+            out.extend(rs)
+    return out
+
+
+def _scene(run: RunDir, condition: str) -> str:
+    return f"{condition} (ID)" if condition == run.config.exp.condition else f"{condition} (OOD)"
+
+
+def experiment_e1(run: RunDir, res: dict, methods: list[str]) -> Experiment:
+    e = run.config.evaluate
+    tasks = run.config.exp.tasks
+    cols = ("condition", *[LABELS[m] for m in methods])
+    by_cond = tuple(
+        (_scene(run, cond), *[_cell(_pool(res, m, condition=cond)) for m in methods]) for cond in e.conditions
+    )
+    pooled = (
+        (
+            "all",
+            *[_cell([r for cond in e.conditions for r in _pool(res, m, condition=cond)]) for m in methods],
+        ),
+    )
+    by_pert = tuple(
+        (
+            p,
+            *[
+                _cell([r for cond in e.conditions for r in _pool(res, m, condition=cond, perturbation=p)])
+                for m in methods
+            ],
+        )
+        for p in e.perturbations
+    )
+    by_task = tuple(
+        (
+            t,
+            *[
+                _cell([r for cond in e.conditions for r in _pool(res, m, condition=cond, task=t)])
+                for m in methods
+            ],
+        )
+        for t in tasks
+    )
+    series = [
+        {
+            "method": m,
+            "condition": cond,
+            "perturbation": p,
+            "task": t,
+            "successes": int(sum(r.success for r in rs if r.ok)),
+            "n": int(sum(r.ok for r in rs)),
+            "errors": int(sum(not r.ok for r in rs)),
+        }
+        for (m, cond, p, t), rs in res.items()
+        if t in tasks
+    ]
+    notes = [
+        f"{e.rollouts} rollouts per (method, condition, perturbation, task) on identical seeds; success ± binomial s.e.",
+        f"ID/OOD relative to the LFP's training scene ({run.config.exp.condition!r}); 'nominal' is the VLA's own scene.",
+    ]
+    notes += [NOT_BUILT[m] for m in run.config.evaluate.methods if m in NOT_BUILT]
+    if "vla_sft" in methods:
+        notes.append(
+            "VLA-SFT: the built-in VLA fine-tuned by flow-matching behaviour cloning on the successful ℓ* rollouts "
+            f"of D_RFT (the same episodes RFT trains on), {run.config.vla_sft.steps} steps, told the task instruction."
+        )
+    return Experiment(
+        "E1",
+        "Success by visual condition for every method",
+        tables=(
+            Table("Success rate by condition (pooled over tasks and paraphrases)", cols, by_cond + pooled),
+            Table(
+                "Success rate by semantic perturbation (pooled over conditions and tasks)",
+                ("perturbation", *cols[1:]),
+                by_pert,
+            ),
+            Table(
+                "Success rate by task (pooled over conditions and paraphrases)", ("task", *cols[1:]), by_task
+            ),
+        ),
+        series={"success": series, "id_conditions": [run.config.exp.condition]},
+        notes=tuple(notes),
+    )
+
+
+def experiment_e2(run: RunDir, res: dict) -> Experiment:
+    e = run.config.evaluate
+    methods = [m for m in e.compose_methods if m not in NOT_BUILT]
+    rows = tuple(
+        (t, *[_cell(res.get((m, e.compose_condition, "nominal", t), [])) for m in methods])
+        for t in e.compose_tasks
+    )
+    pooled = (
+        "all",
+        *[
+            _cell([r for t in e.compose_tasks for r in res.get((m, e.compose_condition, "nominal", t), [])])
+            for m in methods
+        ],
+    )
+    return Experiment(
+        "E2",
+        "Novel task composition",
+        tables=(
+            Table(
+                f"Compose tasks in {e.compose_condition!r}, nominal instruction",
+                ("task", *[LABELS[m] for m in methods]),
+                (*rows, pooled),
+            ),
+        ),
+        series={
+            "success": [
+                {
+                    "method": m,
+                    "task": t,
+                    "successes": int(
+                        sum(r.success for r in res.get((m, e.compose_condition, "nominal", t), []) if r.ok)
+                    ),
+                    "n": int(sum(r.ok for r in res.get((m, e.compose_condition, "nominal", t), []))),
+                }
+                for m in methods
+                for t in e.compose_tasks
+            ]
+        },
+        notes=(f"{e.compose_rollouts} rollouts per (method, task); the LFP never saw these tasks.",),
+    )
+
+
+def experiment_e7(run: RunDir, res: dict, methods: list[str]) -> Experiment:
+    e = run.config.evaluate
+
+    def length(rs: Sequence[Any]) -> Cell:
+        lens = [r.length for r in rs if r.ok and r.success]
+        if not lens:
+            return Cell(math.nan, 0.0, 0)
+        se = float(np.std(lens, ddof=1) / math.sqrt(len(lens))) if len(lens) > 1 else 0.0
+        return Cell(float(np.mean(lens)), se, len(lens))
+
+    rows = tuple(
+        (_scene(run, cond), *[length(_pool(res, m, condition=cond)) for m in methods])
+        for cond in e.conditions
+    )
+    rows += (
+        (
+            "all",
+            *[length([r for cond in e.conditions for r in _pool(res, m, condition=cond)]) for m in methods],
+        ),
+    )
+    return Experiment(
+        "E7",
+        "Mean length of successful trajectories (control steps)",
+        tables=(
+            Table(
+                "Mean successful episode length (steps)",
+                ("condition", *[LABELS[m] for m in methods]),
+                rows,
+                percent=False,
+            ),
+        ),
+        series={
+            "lengths": [
+                {
+                    "method": m,
+                    "condition": cond,
+                    "lengths": [int(r.length) for r in _pool(res, m, condition=cond) if r.ok and r.success],
+                }
+                for m in methods
+                for cond in e.conditions
+            ]
+        },
+        notes=("Only successful episodes count; ± is the standard error of the mean.",),
+    )
+
+
+def experiment_e4(run: RunDir, res: dict) -> Experiment | None:
+    """Refusal: NR/RFT/CP success, confusion matrices, the α sweep and success against FPR."""
+    from vlasteer.calibration import CalibrationWarning
+    from vlasteer.calibration import Threshold
+    from vlasteer.calibration import alpha_sweep
+    from vlasteer.calibration import conformal_threshold
+    from vlasteer.calibration import confusion
+    from vlasteer.calibration import load_threshold
+
+    e = run.config.evaluate
+    if not {"vla", "nr"} <= set(e.methods):
+        return None
+    main, _ = _combos(run)
+    threshold = load_threshold(run.threshold_path)
+    # one test example per evaluation episode: ψ(o_0) and the combination's Δ̂ = NR − VLA (paired seeds)
+    rows = []
+    for combo in main:
+        nr, vla = res[("nr", *combo)], res[("vla", *combo)]
+        pairs = [(a, b) for a, b in zip(nr, vla, strict=True) if a.ok and b.ok]
+        if not pairs:
+            continue
+        delta = float(np.mean([a.success for a, _ in pairs]) - np.mean([b.success for _, b in pairs]))
+        for a, b in pairs:
+            rows.append(
+                {
+                    "spec": a.spec,
+                    "combo": "/".join(combo),
+                    "delta_hat": delta,
+                    "nr_success": bool(a.success),
+                    "vla_success": bool(b.success),
+                }
+            )
+    scores = psi(run, [r["spec"] for r in rows])
+    deltas = np.array([r["delta_hat"] for r in rows])
+    methods = [m for m in ("nr", "rft", "cp") if m in e.methods]
+    success = tuple((LABELS[m], _cell([r for combo in main for r in res[(m, *combo)]])) for m in methods)
+    steer_rate = tuple(
+        (
+            LABELS[m],
+            Cell.success_rate(
+                sum(bool(r.gate) for combo in main for r in res[(m, *combo)] if r.ok),
+                sum(r.ok for combo in main for r in res[(m, *combo)]),
+            ),
+        )
+        for m in methods
+    )
+    thresholds = {"NR": Threshold.fixed(-math.inf), "RFT": Threshold.fixed(0.0), "CP": threshold}
+    conf_rows, conf_series = [], {}
+    for name, t in thresholds.items():
+        cm = confusion(scores, deltas, t).to_dict()
+        conf_series[name] = cm
+        conf_rows.append(
+            (
+                name,
+                *[cm[k] for k in ("accuracy", "tpr", "fpr", "tnr", "fnr", "refusal_rate")],
+                cm["n_helpful"],
+                cm["n_harmful"],
+            )
+        )
+    cal = json.loads(require(run.path("datasets", "D_cal.json"), "calibrate").read_text())["rows"]
+    cal_scores = np.array([r["score"] for r in cal])
+    cal_deltas = np.array([r["delta_hat"] for r in cal])
+    all_scores = np.concatenate([cal_scores, scores])
+    all_deltas = np.concatenate([cal_deltas, deltas])
+    strata = [f"{r['condition']}/{r['perturbation']}/{r['task']}" for r in cal] + [r["combo"] for r in rows]
+    sweep = alpha_sweep(all_scores, all_deltas, n_splits=e.sweep_splits, seed=run.config.seed, strata=strata)
+    sweep_rows = [s.__dict__ for s in sweep]
+    # success against FPR: q̂_α from the whole D_cal, applied to the evaluation episodes; a steered episode
+    # is the NR episode and a refused one the VLA episode of the same seed (identical specs and noise)
+    curve = []
+    for alpha in [s.alpha for s in sweep]:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", CalibrationWarning)
+            t = conformal_threshold(cal_scores, cal_deltas, alpha)
+        steer = t.steer(scores)
+        succ = [r["nr_success"] if s else r["vla_success"] for r, s in zip(rows, steer, strict=True)]
+        cm = confusion(scores, deltas, t)
+        curve.append(
+            {
+                "alpha": alpha,
+                "q_hat": t.q_hat,
+                "fpr": cm.fpr,
+                "tpr": cm.tpr,
+                "refusal_rate": cm.refusal_rate,
+                "success": float(np.mean(succ)) if succ else math.nan,
+                "n": len(succ),
+            }
+        )
+    if rows:
+        curve.append(
+            {
+                "alpha": None,
+                "label": "NR",
+                "fpr": confusion(scores, deltas, -math.inf).fpr,
+                "success": float(np.mean([r["nr_success"] for r in rows])),
+                "n": len(rows),
+            }
+        )
+        curve.append(
+            {
+                "alpha": None,
+                "label": "VLA",
+                "fpr": 0.0,
+                "success": float(np.mean([r["vla_success"] for r in rows])),
+                "n": len(rows),
+            }
+        )
+    notes = [
+        f"Threshold from `vlasteer calibrate`: α={threshold.alpha}, m={threshold.m} harmful of n={threshold.n_cal}, "
+        f"k={threshold.k}, q̂={threshold.q_hat:.4g}.",
+        "Confusion: one test example per evaluation episode (ψ of its o_0) labelled by its combination's Δ̂ = "
+        "success(NR) − success(VLA) on the same seeds; positive = steering helpful (Δ̂ ≥ 0).",
+        f"α sweep: D_cal ∪ evaluation examples, {e.sweep_splits} random calibration/test splits stratified by combination.",
+    ]
+    if threshold.warning:
+        notes.append(f"Calibration warning: {threshold.warning}")
+    return Experiment(
+        "E4",
+        "Refusal: NR, RFT and CP; confusion matrix; α sweep",
+        tables=(
+            Table("Success rate (all evaluation combinations)", ("method", "success"), success),
+            Table("Steering rate (episodes the gate steered)", ("method", "steered"), steer_rate),
+            Table(
+                "Confusion matrix on evaluation episodes",
+                ("gate", "accuracy", "TPR", "FPR", "TNR", "FNR", "refusal rate", "helpful", "harmful"),
+                tuple(conf_rows),
+            ),
+            Table(
+                "α sweep: empirical FPR against target α",
+                ("alpha", "FPR mean", "FPR s.e.", "TPR mean", "refusal", "splits never steering"),
+                tuple(
+                    (s.alpha, s.fpr_mean, s.fpr_se, s.tpr_mean, s.refusal_mean, s.never_steers) for s in sweep
+                ),
+                percent=False,
+            ),
+        ),
+        series={
+            "alpha_sweep": sweep_rows,
+            "success_vs_fpr": curve,
+            "alpha": threshold.alpha,
+            "confusion": conf_series,
+            "success": dict(success),
+            "fpr": {name: cm["fpr"] for name, cm in conf_series.items()},
+            "test_examples": [
+                {"combo": r["combo"], "score": float(s), "delta_hat": r["delta_hat"]}
+                for r, s in zip(rows, scores, strict=True)
+            ],
+        },
+        notes=tuple(notes),
+    )
+
+
+VARIANTS = {"open_loop": "static", "phrase": "phrase", "trajectory": "trajectory"}
+"""E5 row -> search mode: a static rewrite held open-loop, phrase-level and trajectory-level sequences."""
+
+
+def experiment_e5(run: RunDir) -> Experiment:
+    """The search ablation: search in each mode, then replay each mode's ℓ* on fresh seeds against the VLA."""
+    from vlasteer.executor import Job
+    from vlasteer.language_sources import OpenLoopSequence
+    from vlasteer.language_sources import TaskInstruction
+    from vlasteer.phases.presets import parse_context
+    from vlasteer.phases.search import context_id
+    from vlasteer.phases.search import results_path
+    from vlasteer.phases.search import run_search
+    from vlasteer.phases.search import variant
+    from vlasteer.rollout import RolloutConfig
+
+    c, e = run.config, run.config.evaluate
+    best: dict[str, dict[tuple[str, str], list[str]]] = {}
+    for name, mode in VARIANTS.items():
+        other = variant(run, mode)
+        path = results_path(other)
+        summary = json.loads(path.read_text()) if path.is_file() else run_search(other)
+        best[name] = {(s["task"], s["context"]): s["best_sequence"] for s in summary["searches"]}
+    first = stage_seed("evaluate", c.seed) + 20_000
+    rollout = RolloutConfig(progress=False, rng_seed=c.seed)
+    plan = []
+    for task in c.exp.tasks:
+        for context in c.search.contexts:
+            cond, pert = parse_context(context)
+            specs = tuple(EpisodeSpec(task, cond, first + i, pert) for i in range(e.ablation_rollouts))
+            sources = {"vla": TaskInstruction}
+            sources.update({n: partial(OpenLoopSequence, tuple(best[n][(task, context)])) for n in VARIANTS})
+            for name, source in sources.items():
+                job = Job(
+                    name=f"eval/ablation/{name}/{task}/{context_id(context)}",
+                    env=run.env_factory(),
+                    vla=run.vla_factory(),
+                    source=source,
+                    specs=specs,
+                    rollout=rollout,
+                    meta={"stage": "evaluate", "ablation": name},
+                )
+                plan.append(((name, task, context), job))
+    results = run.run_jobs([job for _, job in plan])
+    by = {key: rs for (key, _), rs in zip(plan, results, strict=True)}
+    names = ["vla", *VARIANTS]
+    label = {
+        "vla": "VLA (task instruction)",
+        "open_loop": "open-loop static rewrite",
+        "phrase": "phrase-level (open-loop replay of ℓ*)",
+        "trajectory": "trajectory-level (open-loop replay of ℓ*)",
+    }
+    pooled = {n: _cell([r for (m, _, _), rs in by.items() if m == n for r in rs]) for n in names}
+    rows = tuple((label[n], pooled[n]) for n in names)
+    per_task = tuple(
+        (f"{t} @ {ctx}", *[_cell(by[(n, t, ctx)]) for n in names])
+        for t in c.exp.tasks
+        for ctx in c.search.contexts
+    )
+    return Experiment(
+        "E5",
+        "Search ablation: static rewrite, phrase-level and trajectory-level language",
+        tables=(
+            Table("Success of each search space's ℓ* (fresh seeds, pooled)", ("variant", "success"), rows),
+            Table("Per (task, context)", ("(task, context)", *[label[n] for n in names]), per_task),
+        ),
+        series={"success": {n: pooled[n] for n in VARIANTS}, "vla": pooled["vla"]},
+        notes=(
+            f"Each variant is searched with the same allocation ({c.search.arm.method}) over {c.search.candidates} "
+            "rewrites; its ℓ* is then replayed open-loop by replan step on "
+            f"{e.ablation_rollouts} fresh seeds per (task, context), the same seeds for every variant.",
+            "The paper's ablation distils each variant into the LFP and runs it closed-loop; here the selected "
+            "sequences are compared directly, which isolates the search space but not the distillation.",
+        ),
+    )
+
+
+def experiment_e8(run: RunDir) -> Experiment:
+    path = run.path("search", "results.json")
+    rows, series = [], {}
+    if path.is_file():
+        res = json.loads(path.read_text())
+        for s in res["searches"]:
+            rows.append(
+                (
+                    f"{s['task']} @ {s['context']}",
+                    res["method"],
+                    s["spent"],
+                    s["base"]["pulls"],
+                    s["best"],
+                    Cell(s["delta_hat"], s["delta_se"], 0),
+                )
+            )
+        series["run_searches"] = res["searches"]
+    tables = [
+        Table(
+            "This run's searches",
+            ("(task, context)", "method", "candidate rollouts", "base rollouts", "ℓ*", "Δ̂(ℓ*)"),
+            tuple(rows),
+        )
+    ]
+    notes = [
+        "This run's searches use one method; compare methods with `vlasteer search --search.arm.method lucb`."
+    ]
+    bench = Path(__file__).resolve().parents[3] / "docs" / "results" / "search_efficiency.json"
+    if bench.is_file():
+        data = json.loads(bench.read_text())
+        tables.append(
+            Table(
+                "Synthetic bandits (bench/search_efficiency.py): rollouts spent vs P(best chosen)",
+                ("scenario / method", "rollouts", "P(best)", "P(within 0.05)", "regret"),
+                tuple(
+                    (
+                        f"{r['scenario']} / {r['method']}",
+                        Cell(r["spent"], r.get("spent_se", 0.0), 0),
+                        Cell(r["hit"], r.get("hit_se", 0.0), 0),
+                        Cell(r["good"], r.get("good_se", 0.0), 0),
+                        Cell(r["regret"], r.get("regret_se", 0.0), 0),
+                    )
+                    for r in data["rows"]
+                ),
+                percent=False,
+            )
+        )
+        series["synthetic"] = data["rows"]
+        notes.append(
+            f"The method comparison is imported from {bench.name} ({data.get('note', '')}), not measured on this run's tabletop."
+        )
+    return Experiment(
+        "E8",
+        "Search efficiency: successive halving against an adaptive method",
+        tables=tuple(tables),
+        series=series,
+        notes=tuple(notes),
+    )
+
+
+def run_evaluate(run: RunDir) -> dict[str, str]:
+    t0 = time.perf_counter()
+    e = run.config.evaluate
+    main, compose = _combos(run)
+    methods = [m for m in e.methods if m not in NOT_BUILT]
+    total = len(methods) * len(main) * e.rollouts + len(e.compose_methods) * len(compose) * e.compose_rollouts
+    header(
+        8,
+        "evaluate",
+        f"{len(methods)} methods x {len(main)} combinations x {e.rollouts} + Compose",
+        rollouts=total,
+    )
+    res = rollouts(run)
+    written = {}
+    train = {k: v for k, v in res.items() if k[3] in run.config.exp.tasks and k[1:] in set(main)}
+    exps = [experiment_e1(run, train, methods), experiment_e2(run, res), experiment_e7(run, train, methods)]
+    e4 = experiment_e4(run, train)
+    if e4 is not None:
+        exps.append(e4)
+    if e.ablation:
+        exps.append(experiment_e5(run))
+    exps.append(experiment_e8(run))
+    for x in exps:
+        written[x.id] = str(x.save(run.root))
+    run.mark_finished("evaluate", time.perf_counter() - t0, experiments=sorted(written))
+    print(f"evaluate: wrote {', '.join(sorted(written))} to {run.path('metrics')}", file=sys.stderr)
+    return written
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    cfg = stage_config(
+        argv, "vlasteer evaluate", "Evaluate every method on identical seeds; write E1, E2, E4, E7, E8."
+    )
+    run_evaluate(open_run(cfg))
+    return 0

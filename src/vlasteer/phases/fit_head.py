@@ -1,0 +1,95 @@
+"""``vlasteer fit-head --run DIR``: the improvement head ψ(o_0, task) on D_Δ, from frozen π^RFT features.
+
+    vlasteer fit-head --run runs/x
+
+D_Δ (``RUN/datasets/D_delta.json``, written by search) holds one row per o_0 of ℓ*'s rollouts: the episode
+spec (task, condition, seed, perturbation), its context and the context's Δ̂. o_0 is rendered again from
+the spec (initial states are a function of the spec), π^RFT's ``features(o_0, instruction)`` are the
+inputs and Δ̂ the target of the paper's MLP head (d → 64 → 1, z-scored features, early stopping on a 20%
+split). Writes ``RUN/head/head.pt`` (weights and scaler) and ``RUN/head/fit.json`` (validation MSE and
+the correlation of predicted with observed Δ̂).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from collections.abc import Sequence
+
+import numpy as np
+
+from vlasteer.config import write_json
+from vlasteer.environment import EpisodeSpec
+from vlasteer.errors import VlasteerError
+from vlasteer.phases.rundir import RunDir
+from vlasteer.phases.rundir import header
+from vlasteer.phases.rundir import open_run
+from vlasteer.phases.rundir import require
+from vlasteer.phases.rundir import stage_config
+
+
+def instruction(spec: EpisodeSpec) -> str:
+    from vlasteer.envs.tabletop.tasks import get_task
+
+    return get_task(spec.task).instruction_for(spec.perturbation)
+
+
+def rft_features(run: RunDir, specs: Sequence[EpisodeSpec]) -> np.ndarray:
+    """(N, d) π^RFT features of o_0 for each spec, told the spec's (perturbed) instruction as the task."""
+    from vlasteer.phases.factories import initial_observations
+    from vlasteer.phases.factories import lfp
+
+    policy = lfp(str(require(run.checkpoint("rft"), "rft")), run.config.device)
+    obs = initial_observations(run.env_factory(), specs)
+    return np.asarray(policy.features(obs, [instruction(s) for s in specs]), dtype=np.float32)
+
+
+def psi(run: RunDir, specs: Sequence[EpisodeSpec]) -> np.ndarray:
+    """(N,) ψ(o_0, task) of each spec with the fitted head."""
+    from vlasteer.phases.factories import head
+
+    if not specs:
+        return np.zeros(0)
+    return head(str(require(run.head_path, "fit-head"))).predict(rft_features(run, specs))
+
+
+def specs_of(rows: Sequence[dict]) -> list[EpisodeSpec]:
+    return [EpisodeSpec(r["task"], r["condition"], int(r["seed"]), r["perturbation"]) for r in rows]
+
+
+def run_fit_head(run: RunDir) -> dict:
+    from vlasteer.improvement_head import MLPImprovementHead
+
+    t0 = time.perf_counter()
+    rows = json.loads(require(run.path("datasets", "D_delta.json"), "search").read_text())["rows"]
+    header(6, "fit-head", f"MLP head on {len(rows)} D_Δ rows (π^RFT features of o_0)")
+    if len(rows) < 2:
+        raise VlasteerError(f"D_Δ has {len(rows)} rows; the head needs at least 2 (run a larger search)")
+    feats = rft_features(run, specs_of(rows))
+    delta = np.array([r["delta_hat"] for r in rows], dtype=np.float32)
+    model = MLPImprovementHead(run.config.head)
+    result = model.fit(feats, delta)
+    model.save(run.head_path)
+    info = {
+        "rows": len(rows),
+        "contexts": len({(r["task"], r["context"]) for r in rows}),
+        "feature_dim": int(feats.shape[1]),
+        **result.to_dict(),
+        "delta_hat_mean": float(delta.mean()),
+        "delta_hat_std": float(delta.std()),
+    }
+    write_json(run.path("head", "fit.json"), info)
+    run.mark_finished("fit_head", time.perf_counter() - t0, head=str(run.head_path), val_mse=result.val_mse)
+    print(
+        f"fit-head: val MSE {result.val_mse:.4f}, Pearson r {result.val_pearson:.3f} on {result.n_val} rows "
+        f"-> {run.head_path}",
+        file=sys.stderr,
+    )
+    return info
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    cfg = stage_config(argv, "vlasteer fit-head", "Fit the improvement head on D_Δ.")
+    run_fit_head(open_run(cfg))
+    return 0

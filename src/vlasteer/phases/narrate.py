@@ -1,0 +1,177 @@
+"""``vlasteer narrate --run DIR``: D_exp (base-VLA rollouts with frames) narrated into D_nar.
+
+    vlasteer narrate --run runs/x --preset quick
+    vlasteer narrate --run runs/x --narrate.narrator vlm --narrate.endpoint http://127.0.0.1:8000/v1 --narrate.model M
+
+Stage 1 (``collect_exp``): K base-VLA rollouts per training task in the LFP's training scene
+(``exp.condition``, default ``viewpoint``), recorded every step into the run's episode store.
+Stage 2 (``narrate``): the narrator labels every replan step of every D_exp video with the subtask under
+way (oracle by default, a VLM over an OpenAI-compatible endpoint with ``--narrate.narrator vlm``); the
+rows (agent and wrist image at that replan step, task instruction, label) become ``RUN/datasets/D_nar.npz``.
+Both are resumable: finished rollouts come from the store, a finished D_nar is kept.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Sequence
+
+import numpy as np
+
+from vlasteer.config import write_json
+from vlasteer.environment import EpisodeSpec
+from vlasteer.errors import VlasteerError
+from vlasteer.phases.rundir import RunDir
+from vlasteer.phases.rundir import header
+from vlasteer.phases.rundir import open_run
+from vlasteer.phases.rundir import stage_config
+from vlasteer.phases.rundir import stage_seed
+
+
+def exp_jobs(run: RunDir) -> list:
+    from vlasteer.executor import Job
+    from vlasteer.language_sources import TaskInstruction
+    from vlasteer.rollout import RolloutConfig
+
+    c = run.config
+    first = stage_seed("exp", c.seed)
+    rollout = RolloutConfig(progress=False, record_steps=True, rng_seed=c.seed)
+    return [
+        Job(
+            name=f"exp/{task}/{c.exp.condition}",
+            env=run.env_factory(),
+            vla=run.vla_factory(),
+            source=TaskInstruction,
+            specs=tuple(EpisodeSpec(task, c.exp.condition, first + i) for i in range(c.exp.rollouts)),
+            rollout=rollout,
+            meta={"stage": "exp", "source": "task_instruction"},
+        )
+        for task in c.exp.tasks
+    ]
+
+
+def collect_exp(run: RunDir) -> dict:
+    """Roll out D_exp (resumable) and write ``RUN/datasets/D_exp.json`` listing its episodes."""
+    t0 = time.perf_counter()
+    c = run.config
+    jobs = exp_jobs(run)
+    header(
+        1,
+        "exp",
+        f"D_exp: {c.exp.rollouts} base-VLA rollouts x {len(jobs)} tasks in {c.exp.condition!r}",
+        rollouts=c.exp.rollouts * len(jobs),
+    )
+    results = run.run_jobs(jobs)
+    rows = []
+    for job, rs in zip(jobs, results, strict=True):
+        ok = [r for r in rs if r.ok]
+        rows.append(
+            {
+                "job": job.name,
+                "task": job.specs[0].task,
+                "episodes": len(rs),
+                "errors": len(rs) - len(ok),
+                "success_rate": float(np.mean([r.success for r in ok])) if ok else float("nan"),
+            }
+        )
+    summary = {"condition": c.exp.condition, "jobs": rows}
+    write_json(run.path("datasets", "D_exp.json"), summary)
+    run.mark_finished("exp", time.perf_counter() - t0, episodes=sum(r["episodes"] for r in rows))
+    return summary
+
+
+def make_narrator(run: RunDir):
+    c = run.config.narrate
+    if c.narrator == "oracle":
+        from vlasteer.narrators.oracle import OracleNarrator
+
+        return OracleNarrator()
+    from vlasteer.narrators.vlm import VLMNarrator
+    from vlasteer.narrators.vlm import VLMNarratorConfig
+    from vlasteer.openai_chat import ChatConfig
+
+    return VLMNarrator(VLMNarratorConfig(chat=ChatConfig(base_url=c.endpoint, model=c.model)))
+
+
+def narrate(run: RunDir) -> dict:
+    """D_exp episodes → ``NarratorEpisode``s (one frame per replan step) → narrator → ``D_nar.npz``."""
+    from vlasteer.language_policy import LanguageDataset
+    from vlasteer.narrator import NarratorEpisode
+
+    t0 = time.perf_counter()
+    out = run.dataset("nar")
+    jobs = exp_jobs(run)
+    header(2, "narrate", f"{run.config.narrate.narrator} narrator over {len(jobs)} tasks' D_exp videos")
+    store = run.store
+    episodes, images = [], {}
+    for job in jobs:
+        df = store.episodes(job.name)
+        for row in df.to_dict("records"):
+            if not row.get("steps_path"):
+                continue
+            steps = store.load_steps(row["key"])
+            h = max(1, int(row["replan_steps"]))
+            agent, wrist = steps["agent_image"][::h], steps["wrist_image"][::h]
+            labels = None if row.get("subtasks") is None else tuple(row["subtasks"])
+            n = len(agent) if labels is None else min(len(agent), len(labels))
+            if n == 0:
+                continue
+            episodes.append(
+                NarratorEpisode(
+                    episode_id=row["key"],
+                    task=row["task"],
+                    instruction=row["instruction"],
+                    frames=np.ascontiguousarray(agent[:n]),
+                    oracle_labels=None if labels is None else labels[:n],
+                )
+            )
+            images[row["key"]] = (agent[:n], wrist[:n])
+    if not episodes:
+        raise VlasteerError(
+            "D_exp has no recorded episodes to narrate; run `vlasteer narrate` after D_exp rollouts"
+        )
+    result = make_narrator(run).narrate(episodes, progress=run.config.progress)
+    ids = {e.episode_id: i for i, e in enumerate(episodes)}
+    rows = []
+    for n in result.narrations:
+        agent, wrist = images[n.episode_id]
+        for t, label in enumerate(n.labels):
+            rows.append(
+                {
+                    "agent_image": agent[t],
+                    "wrist_image": wrist[t],
+                    "task": n.instruction,
+                    "target": label,
+                    "episode": ids[n.episode_id],
+                    "step": t,
+                }
+            )
+    if not rows:
+        raise VlasteerError(
+            f"the narrator labelled none of the {len(episodes)} D_exp videos; failures: "
+            f"{[f.error for f in result.failures[:3]]}"
+        )
+    LanguageDataset.from_rows(rows).save(out)
+    info = {
+        "videos": len(episodes),
+        "narrated": len(result.narrations),
+        "rows": len(rows),
+        "failures": [f.__dict__ for f in result.failures],
+        "decompositions": {k: list(v) for k, v in result.decompositions.items()},
+    }
+    write_json(run.path("datasets", "narration.json"), info)
+    run.mark_finished("narrate", time.perf_counter() - t0, rows=len(rows), dataset=str(out))
+    print(
+        f"narrate: {len(rows)} rows from {len(result.narrations)}/{len(episodes)} videos -> {out}",
+        file=sys.stderr,
+    )
+    return info
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    cfg = stage_config(argv, "vlasteer narrate", "D_exp rollouts, then narration into D_nar (resumable).")
+    run = open_run(cfg)
+    collect_exp(run)
+    narrate(run)
+    return 0

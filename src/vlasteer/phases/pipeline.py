@@ -1,0 +1,144 @@
+"""``vlasteer pipeline --run DIR``: every stage in order, each resumable, skipping the finished ones.
+
+    vlasteer pipeline --run runs/quick --preset quick     # CI sizes, a few minutes on 2 CPU cores
+    vlasteer pipeline --run runs/demo --preset demo       # what `vlasteer demo` runs
+    vlasteer pipeline --run runs/paper --preset paper --executor ray
+    vlasteer pipeline --run runs/quick --stop-after sft   # stop there; rerun without it to go on
+
+Stages: D_exp rollouts → narrate → sft → search → rft → fit-head → calibrate → evaluate → report.
+A stage recorded in ``RUN/stages.json`` is not run again; a stage killed half-way is rerun and finds its
+finished rollouts in the store and its training checkpoints on disk. The config snapshot is
+``RUN/config.json``; rerunning with other sizes updates it but never redoes a finished stage.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+import time
+from collections.abc import Sequence
+
+from vlasteer.phases.presets import STAGES
+from vlasteer.phases.rundir import RunDir
+from vlasteer.phases.rundir import header
+from vlasteer.phases.rundir import open_run
+from vlasteer.phases.rundir import require
+from vlasteer.phases.rundir import stage_config
+
+
+def ensure_base(run: RunDir):
+    """π^Base, the LFP backend before any fine-tuning (the paper's zero-shot baseline), saved once."""
+    from vlasteer.sft import new_policy
+
+    c = run.config
+    base = run.checkpoint("base")
+    if not (base / "lfp.json").is_file():
+        new_policy(c.sft.backend, model=c.sft.model, device=c.device, seed=c.sft.train.seed).save(base)
+    return base
+
+
+def run_sft(run: RunDir) -> dict:
+    """π^SFT on D_nar (G's ``train_lfp``), and the untuned LFP saved as π^Base."""
+    from vlasteer.language_policy import load_run_dataset
+    from vlasteer.sft import train_lfp
+
+    t0 = time.perf_counter()
+    c = run.config
+    header(
+        3, "sft", f"narrated fine-tuning of the {c.sft.backend} LFP", train_steps=c.sft.train.max_steps or 0
+    )
+    require(run.dataset("nar"), "narrate")
+    ensure_base(run)
+    summary = train_lfp(
+        load_run_dataset(run.root, "nar"),
+        run.checkpoint("sft"),
+        c.sft.train,
+        backend=c.sft.backend,
+        model=c.sft.model,
+        device=c.device,
+        progress=c.progress,
+    )
+    run.mark_finished("sft", time.perf_counter() - t0, steps=summary.steps, final_loss=summary.final_loss)
+    return {"steps": summary.steps, "final_loss": summary.final_loss}
+
+
+def run_report(run: RunDir) -> str:
+    """``vlasteer report`` if it is installed; otherwise say where the metrics are."""
+    t0 = time.perf_counter()
+    header(9, "report", f"from {run.path('metrics')}")
+    try:
+        report = importlib.import_module("vlasteer.report")
+    except ImportError:
+        where = str(run.path("metrics"))
+        print(f"report: vlasteer.report is not available; the experiments are in {where}", file=sys.stderr)
+        return where
+    code = report.main(["--run", str(run.root)])
+    if code:
+        print(
+            f"report: vlasteer report exited with {code}; the experiments are in {run.path('metrics')}",
+            file=sys.stderr,
+        )
+        return str(run.path("metrics"))
+    run.mark_finished("report", time.perf_counter() - t0)
+    return str(run.path("report"))
+
+
+def _stage_functions():
+    from vlasteer.phases.calibrate import run_calibrate
+    from vlasteer.phases.evaluate import run_evaluate
+    from vlasteer.phases.fit_head import run_fit_head
+    from vlasteer.phases.narrate import collect_exp
+    from vlasteer.phases.narrate import narrate
+    from vlasteer.phases.rft import run_rft
+    from vlasteer.phases.search import run_search
+
+    return {
+        "exp": collect_exp,
+        "narrate": narrate,
+        "sft": run_sft,
+        "search": run_search,
+        "rft": run_rft,
+        "fit_head": run_fit_head,
+        "calibrate": run_calibrate,
+        "evaluate": run_evaluate,
+        "report": run_report,
+    }
+
+
+def run_pipeline(run: RunDir) -> dict[str, float]:
+    """Run every unfinished stage in order (up to ``stop_after``); returns seconds per stage run now."""
+    import torch
+
+    torch.set_num_threads(1)  # the shipped checkpoints and timings assume one thread per process
+    functions = _stage_functions()
+    took: dict[str, float] = {}
+    done = run.stages()
+    for i, stage in enumerate(STAGES, start=1):
+        if stage in done:
+            print(
+                f"[{i}/9] {stage}: finished earlier ({done[stage].get('seconds', 0):.0f} s), skipped",
+                file=sys.stderr,
+            )
+        else:
+            t0 = time.perf_counter()
+            functions[stage](run)
+            took[stage] = time.perf_counter() - t0
+        if stage == run.config.stop_after:
+            print(
+                f"pipeline: stopped after {stage} (--stop-after); rerun without it to continue",
+                file=sys.stderr,
+            )
+            break
+    return took
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    cfg = stage_config(
+        argv, "vlasteer pipeline", "Run every stage of the method, resumably.", require_run=False
+    )
+    run = open_run(cfg)
+    t0 = time.perf_counter()
+    took = run_pipeline(run)
+    ran = ", ".join(f"{k} {v:.0f}s" for k, v in took.items()) or "nothing left to do"
+    print(f"pipeline: {run.root} in {time.perf_counter() - t0:.0f} s ({ran})", file=sys.stderr)
+    return 0

@@ -1,0 +1,162 @@
+"""``vlasteer rft --run DIR``: rejection fine-tuning, π^RFT from π^SFT on successful rollouts of ℓ*.
+
+    vlasteer rft --run runs/x
+    vlasteer rft --run runs/x --rft.rollouts 10       # E3's data-size knob (10, 30 or 50)
+
+For each searched (task, context), ℓ* (from ``RUN/search/results.json``) is replayed open-loop by replan
+step in rounds of ``rft.round_size`` on-policy rollouts until K' = ``rft.rollouts`` have succeeded (or
+``rft.max_rounds`` rounds). Every replan step of the first K' successful ones gives a row
+(o_t, task instruction, ℓ*_t) of D_RFT (``RUN/datasets/D_rft.npz``), and the LFP is fine-tuned from the SFT
+checkpoint with the ``rft`` hyperparameters into ``RUN/checkpoints/rft``. Rollouts come from the store and
+training resumes from its last checkpoint, so a rerun after a kill redoes nothing.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from collections.abc import Sequence
+from functools import partial
+
+import numpy as np
+
+from vlasteer.config import write_json
+from vlasteer.environment import EpisodeSpec
+from vlasteer.errors import VlasteerError
+from vlasteer.phases.presets import parse_context
+from vlasteer.phases.rundir import RunDir
+from vlasteer.phases.rundir import header
+from vlasteer.phases.rundir import open_run
+from vlasteer.phases.rundir import require
+from vlasteer.phases.rundir import stage_config
+from vlasteer.phases.rundir import stage_seed
+from vlasteer.phases.search import context_id
+
+
+def collect(run: RunDir) -> dict:
+    """Successful ℓ* rollouts per (task, context) → D_RFT rows; returns the collection summary."""
+    from vlasteer.executor import Job
+    from vlasteer.language_policy import LanguageDataset
+    from vlasteer.language_sources import OpenLoopSequence
+    from vlasteer.rollout import RolloutConfig
+
+    c = run.config
+    results = json.loads(require(run.path("search", "results.json"), "search").read_text())
+    want, size = c.rft.rollouts, c.rft.round_size
+    first = stage_seed("rft", c.seed)
+    rollout = RolloutConfig(progress=False, record_steps=True, rng_seed=c.seed)
+    state = {(e["task"], e["context"]): {"seq": e["best_sequence"], "jobs": []} for e in results["searches"]}
+    for r in range(c.rft.max_rounds):
+        jobs = []
+        for (task, context), st in state.items():
+            successes = int(run.episodes_of(st["jobs"])["success"].sum())
+            if successes >= want:
+                continue
+            condition, perturbation = parse_context(context)
+            jobs.append(
+                Job(
+                    name=f"rft/{task}/{context_id(context)}/round{r}",
+                    env=run.env_factory(),
+                    vla=run.vla_factory(),
+                    source=partial(OpenLoopSequence, tuple(st["seq"])),
+                    specs=tuple(
+                        EpisodeSpec(task, condition, first + r * size + i, perturbation) for i in range(size)
+                    ),
+                    rollout=rollout,
+                    meta={"stage": "rft", "source": "l_star_open_loop"},
+                )
+            )
+            st["jobs"].append(jobs[-1].name)
+        if not jobs:
+            break
+        run.run_jobs(jobs)
+    rows, per_pair = [], []
+    for (task, context), st in state.items():
+        df = run.episodes_of(st["jobs"])
+        episodes = df.sort_values(["job", "index"]).to_dict("records") if len(df) else []
+        good = [row for row in episodes if row["success"] and row.get("steps_path")][:want]
+        for k, row in enumerate(good):
+            steps = run.store.load_steps(row["key"])
+            h = max(1, int(row["replan_steps"]))
+            agent, wrist = steps["agent_image"][::h], steps["wrist_image"][::h]
+            prompts = list(row["prompts"])
+            for t in range(min(len(agent), len(prompts))):
+                rows.append(
+                    {
+                        "agent_image": agent[t],
+                        "wrist_image": wrist[t],
+                        "task": row["instruction"],
+                        "target": prompts[t],
+                        "episode": len(per_pair) * 10_000 + k,
+                        "step": t,
+                    }
+                )
+        per_pair.append(
+            {
+                "task": task,
+                "context": context,
+                "rollouts": len(episodes),
+                "successful": len(good),
+                "wanted": want,
+                "keys": [row["key"] for row in good],
+                "success_rate": float(np.mean([r["success"] for r in episodes])) if episodes else None,
+            }
+        )
+        if len(good) < want:
+            print(
+                f"rft: only {len(good)} of {want} successful rollouts of ℓ* for {task} @ {context} after "
+                f"{c.rft.max_rounds} rounds; training on what there is",
+                file=sys.stderr,
+            )
+    if not rows:
+        raise VlasteerError(
+            "no rollout of any ℓ* succeeded, so D_RFT is empty; raise rft.max_rounds or rft.round_size"
+        )
+    LanguageDataset.from_rows(rows).save(run.dataset("rft"))
+    info = {"rows": len(rows), "pairs": per_pair}
+    write_json(run.path("datasets", "D_rft.json"), info)
+    return info
+
+
+def run_rft(run: RunDir) -> dict:
+    from vlasteer.language_policy import load_run_dataset
+    from vlasteer.sft import train_lfp
+
+    t0 = time.perf_counter()
+    c = run.config
+    pairs = len(c.exp.tasks) * len(c.search.contexts)
+    header(
+        5,
+        "rft",
+        f"collect K'={c.rft.rollouts} successful ℓ* rollouts x {pairs} (task, context), then fine-tune",
+        rollouts=pairs * c.rft.round_size * 2,
+        train_steps=c.rft.train.max_steps or 0,
+    )
+    info = collect(run)
+    summary = train_lfp(
+        load_run_dataset(run.root, "rft"),
+        run.checkpoint("rft"),
+        c.rft.train,
+        init=require(run.checkpoint("sft"), "sft"),
+        device=c.device,
+        progress=c.progress,
+    )
+    info["train"] = {
+        "steps": summary.steps,
+        "first_loss": summary.first_loss,
+        "final_loss": summary.final_loss,
+    }
+    write_json(run.path("datasets", "D_rft.json"), info)
+    run.mark_finished(
+        "rft", time.perf_counter() - t0, rows=info["rows"], checkpoint=str(run.checkpoint("rft"))
+    )
+    return info
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    cfg = stage_config(
+        argv, "vlasteer rft", "Rejection fine-tuning on successful rollouts of ℓ* (resumable)."
+    )
+    run_rft(open_run(cfg))
+    return 0

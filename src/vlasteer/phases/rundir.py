@@ -1,0 +1,244 @@
+"""The run directory: where every stage reads its inputs and writes its outputs.
+
+    RUN/config.json            the PipelineConfig snapshot (stage commands start from it)
+    RUN/stages.json            which stages finished, when, how long they took, what they wrote
+    RUN/store/                 the episode store (vlasteer.store): every rollout of every stage
+    RUN/datasets/D_nar.npz     narrated dataset (language_policy.dataset_path)
+    RUN/datasets/D_rft.npz     rejection fine-tuning dataset
+    RUN/datasets/D_exp.json    which stored episodes make D_exp
+    RUN/datasets/D_delta.json  (o_0 spec, task, context, Δ̂) rows for the improvement head
+    RUN/datasets/D_cal.json    calibration rows (o_0 spec, combination, Δ̂, ψ)
+    RUN/search/                per (task, context): seed sequence, candidates, best-arm state, result
+    RUN/checkpoints/{base,sft,rft}/   LFPs (base: the untuned LFP, π^Base)
+    RUN/head/head.pt, fit.json the improvement head with its scaler, and its validation metrics
+    RUN/threshold.json         the calibrated threshold (alpha, m, k, q_hat, scores)
+    RUN/metrics/E*.json        experiments (vlasteer.results.Experiment)
+    RUN/report/                the report (vlasteer report)
+
+A stage is finished when ``stages.json`` says so; every stage is also idempotent on its own (rollouts
+come from the store, trained checkpoints are reused), so a killed stage rerun redoes no finished work.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import cached_property
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+from vlasteer.config import parse
+from vlasteer.config import to_jsonable
+from vlasteer.config import write_json
+from vlasteer.errors import ConfigError
+from vlasteer.phases.presets import PRESETS
+from vlasteer.phases.presets import PipelineConfig
+from vlasteer.phases.presets import load_snapshot
+
+CONFIG = "config.json"
+STAGES_FILE = "stages.json"
+
+# Episode seeds of each stage live in their own block above the VLA's training seeds, so no stage ever
+# rolls out an initial state that another stage (or the VLA's demonstrations) used.
+SEED_BLOCK = {"exp": 0, "search": 1, "rft": 2, "calibrate": 3, "evaluate": 4}
+BASE_OFFSET = 50_000
+"""Base (task-instruction) rollouts of a Δ̂ estimate use seeds this far above the steered ones: independent."""
+
+
+def stage_seed(stage: str, seed: int) -> int:
+    """First episode seed of ``stage`` for the run seed ``seed``."""
+    from vlasteer.vlas.builtin.train import TRAIN_SEED_SPACE
+
+    return TRAIN_SEED_SPACE + 1_000_000 * (1 + seed) + 100_000 * SEED_BLOCK[stage]
+
+
+@dataclass
+class RunDir:
+    """Paths and bookkeeping of one run directory."""
+
+    config: PipelineConfig
+
+    @property
+    def root(self) -> Path:
+        return Path(self.config.run)
+
+    def path(self, *parts: str) -> Path:
+        return self.root.joinpath(*parts)
+
+    def dataset(self, name: str) -> Path:
+        from vlasteer.language_policy import dataset_path
+
+        return dataset_path(self.root, name)
+
+    def checkpoint(self, name: str) -> Path:
+        """``checkpoints/<name>``; for ``sft``, also where ``vlasteer sft --run DIR`` writes (``lfp_sft``)."""
+        path = self.path("checkpoints", name)
+        legacy = self.path("checkpoints", "lfp_sft")
+        if name == "sft" and not path.exists() and (legacy / "lfp.json").is_file():
+            return legacy
+        return path
+
+    @property
+    def head_path(self) -> Path:
+        return self.path("head", "head.pt")
+
+    @property
+    def threshold_path(self) -> Path:
+        return self.path("threshold.json")
+
+    @cached_property
+    def store(self):
+        from vlasteer.store import EpisodeStore
+
+        return EpisodeStore(self.path("store"))
+
+    def episodes_of(self, jobs: Sequence[str]):
+        """Stored completed episodes of the named jobs (one read of the store), as a DataFrame."""
+        df = self.store.episodes()
+        return df[df["job"].isin(list(jobs))].reset_index(drop=True)
+
+    # -- stages.json --------------------------------------------------------------------------------
+
+    def stages(self) -> dict[str, Any]:
+        path = self.path(STAGES_FILE)
+        if not path.is_file():
+            return {}
+        try:
+            return json.loads(path.read_text())
+        except json.JSONDecodeError as err:
+            raise ConfigError(
+                f"{path} is not valid JSON ({err}); delete it and rerun (finished work is kept)"
+            ) from err
+
+    def finished(self, stage: str) -> bool:
+        return stage in self.stages()
+
+    def vla_identity(self) -> str:
+        """sha256 prefix of the VLA checkpoint file, so a run records which VLA each stage ran against."""
+        from vlasteer.vlas.builtin import DEFAULT_CHECKPOINT
+
+        path = Path(self.config.vla_checkpoint or DEFAULT_CHECKPOINT)
+        if not path.is_file():
+            return "missing"
+        return f"{path.name}:{hashlib.sha256(path.read_bytes()).hexdigest()[:12]}"
+
+    def mark_finished(self, stage: str, seconds: float, **outputs: Any) -> None:
+        stages = self.stages()
+        stages[stage] = {
+            "finished_at": time.time(),
+            "seconds": round(seconds, 2),
+            "vla": self.vla_identity(),
+            **outputs,
+        }
+        write_json(self.path(STAGES_FILE), stages)
+
+    def write_snapshot(self) -> None:
+        write_json(self.path(CONFIG), self.config)
+
+    # -- rollouts -----------------------------------------------------------------------------------
+
+    def executor(self):
+        from vlasteer.executor import make_executor
+
+        c = self.config
+        if c.executor == "process":
+            return make_executor("process", max_workers=c.workers)
+        if c.executor == "ray":
+            return make_executor("ray", address=c.ray_address or None)
+        return make_executor("inprocess")
+
+    def env_factory(self, batch_size: int | None = None):
+        from vlasteer.envs.tabletop import TabletopConfig
+        from vlasteer.envs.tabletop import TabletopEnv
+
+        return partial(TabletopEnv, batch_size or self.config.batch_size, TabletopConfig())
+
+    def vla_factory(self):
+        from vlasteer.phases.factories import builtin_vla
+
+        return partial(
+            builtin_vla, None if self.config.vla_checkpoint is None else str(self.config.vla_checkpoint)
+        )
+
+    def run_jobs(self, jobs: Sequence[Any]) -> list[list[Any]]:
+        """Run jobs through the configured executor, skipping and recording episodes in the store."""
+        from vlasteer.executor import run_jobs
+
+        if not jobs:
+            return []
+        executor = self.executor()
+        try:
+            return run_jobs(executor, jobs, store=self.store, progress=self.config.progress)
+        finally:
+            shutdown = getattr(executor, "shutdown", None)
+            if shutdown is not None and self.config.executor != "inprocess":
+                shutdown()
+
+
+def header(index: int, stage: str, what: str, rollouts: int = 0, train_steps: int = 0) -> None:
+    """The one-line stage header with a rough ETA (rates measured on a shared 2-core CPU)."""
+    seconds = rollouts / 6.0 + train_steps * 0.7
+    eta = f"~{seconds / 60:.1f} min" if seconds >= 60 else f"~{seconds:.0f} s"
+    print(f"[{index}/9] {stage}: {what} (ETA {eta} on 2 CPU cores)", file=sys.stderr, flush=True)
+
+
+def _run_from_argv(argv: Sequence[str]) -> Path | None:
+    for i, arg in enumerate(argv):
+        if arg == "--run" and i + 1 < len(argv):
+            return Path(argv[i + 1])
+        if arg.startswith("--run="):
+            return Path(arg.split("=", 1)[1])
+    return None
+
+
+def stage_config(
+    argv: Sequence[str] | None, prog: str, description: str, *, require_run: bool = True
+) -> PipelineConfig:
+    """Parse a stage command's flags, starting from RUN/config.json when the run has one, else a preset."""
+    argv = list(argv or [])
+    run = _run_from_argv(argv)
+    presets: dict[str, PipelineConfig] = dict(PRESETS)
+    default = "demo"
+    if run is not None and (run / CONFIG).is_file() and not any(a.startswith("--preset") for a in argv):
+        presets = {"snapshot": load_snapshot(run / CONFIG), **presets}
+        default = "snapshot"
+    if require_run and run is None and not any(a in ("-h", "--help") for a in argv):
+        raise ConfigError(f"{prog} needs --run DIR (the run directory to read from and write to)")
+    return parse(
+        PipelineConfig, argv, prog=prog, description=description, presets=presets, default_preset=default
+    )
+
+
+def open_run(cfg: PipelineConfig) -> RunDir:
+    """The run directory of ``cfg``, with its config snapshot written (or refreshed)."""
+    run = RunDir(cfg)
+    run.root.mkdir(parents=True, exist_ok=True)
+    old = run.path(CONFIG)
+    if old.is_file():
+        before = json.loads(old.read_text())
+        after = to_jsonable(cfg)
+        changed = sorted(
+            k for k in after if before.get(k) != after.get(k) and k not in ("stop_after", "progress")
+        )
+        if changed:
+            print(
+                f"note: {old} differs from this invocation in {changed}; the snapshot is updated. Stages already "
+                "finished are not redone (delete their entry from stages.json to redo one).",
+                file=sys.stderr,
+            )
+    run.write_snapshot()
+    return run
+
+
+def require(path: Path, stage: str) -> Path:
+    """``path`` must exist; otherwise say which stage writes it."""
+    if not path.exists():
+        raise ConfigError(
+            f"{path} does not exist; run `vlasteer {stage} --run DIR` first (or `vlasteer pipeline`)"
+        )
+    return path

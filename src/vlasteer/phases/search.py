@@ -1,0 +1,322 @@
+"""``vlasteer search --run DIR``: interactive language search per (task, context), the paper's Phase 2.
+
+    vlasteer search --run runs/x                              # successive halving (M, G, +extra)
+    vlasteer search --run runs/x --search.arm.method lucb     # the adaptive best-arm method
+    vlasteer search --run runs/x --search.mode phrase         # the E5 phrase-level ablation
+
+For each (task, context = CONDITION/PERTURBATION):
+1. π^SFT drives the VLA closed-loop for one rollout; its prompt at every replan step is the seed sequence ℓ̄_0:T;
+2. the perturber rewrites it N ways (grammar by default; trajectory mode); the seed is one more candidate;
+3. Δ̂ by Monte Carlo: candidate rollout i replays the candidate open-loop by replan step (``OpenLoopSequence``)
+   from seed S + i; base rollout i uses the task instruction from the independent seed S + 50000 + i;
+4. ``best_arm`` decides how many rollouts each candidate gets; all searches advance together, round by
+   round, so one executor batch serves every (task, context);
+5. Δ̂ ± s.e. of every candidate goes to ``RUN/search/<task>__<context>.json`` and ℓ* = argmax Δ̂.
+Then D_Δ rows (o_0 spec, task, context, Δ̂(ℓ*)) go to ``RUN/datasets/D_delta.json``.
+
+Resumable: the store holds every rollout and each search's best-arm state is saved after every round;
+a rerun asks for the same pulls, finds them in the store and tells them, so no rollout runs twice.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+import time
+from collections.abc import Sequence
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+from vlasteer.best_arm import BASE
+from vlasteer.best_arm import load_search
+from vlasteer.best_arm import make_search
+from vlasteer.config import write_json
+from vlasteer.environment import EpisodeSpec
+from vlasteer.errors import VlasteerError
+from vlasteer.phases.presets import parse_context
+from vlasteer.phases.rundir import BASE_OFFSET
+from vlasteer.phases.rundir import RunDir
+from vlasteer.phases.rundir import header
+from vlasteer.phases.rundir import open_run
+from vlasteer.phases.rundir import require
+from vlasteer.phases.rundir import stage_config
+from vlasteer.phases.rundir import stage_seed
+
+SEED_ROLLOUT_OFFSET = 90_000
+
+
+def context_id(context: str) -> str:
+    condition, perturbation = parse_context(context)
+    return f"{condition}-{perturbation}"
+
+
+def make_perturber(run: RunDir):
+    c = run.config.search
+    if c.perturber == "grammar":
+        from vlasteer.perturbers.grammar import GrammarPerturber
+
+        return GrammarPerturber()
+    from vlasteer.openai_chat import ChatConfig
+    from vlasteer.perturbers.llm import LLMPerturber
+    from vlasteer.perturbers.llm import LLMPerturberConfig
+
+    return LLMPerturber(LLMPerturberConfig(chat=ChatConfig(base_url=c.endpoint, model=c.model)))
+
+
+def _job_prefix(run: RunDir, task: str, context: str) -> str:
+    # the mode and method change the rollouts, so they are part of the store's job names
+    c = run.config.search
+    return f"search/{c.mode}/{c.arm.method}/{task}/{context_id(context)}"
+
+
+def _state_path(run: RunDir, task: str, context: str) -> Path:
+    c = run.config.search
+    suffix = (
+        "" if (c.mode, c.arm.method) == ("trajectory", "successive_halving") else f"__{c.mode}_{c.arm.method}"
+    )
+    return run.path("search", f"{task}__{context_id(context)}{suffix}.json")
+
+
+def seed_sequences(run: RunDir, pairs: list[tuple[str, str]]) -> dict[tuple[str, str], list[str]]:
+    """ℓ̄_0:T per (task, context): the prompts π^SFT gave the VLA in one closed-loop rollout."""
+    from vlasteer.executor import Job
+    from vlasteer.phases.factories import closed_loop
+    from vlasteer.rollout import RolloutConfig
+
+    c = run.config
+    sft = str(require(run.checkpoint("sft"), "sft"))
+    first = stage_seed("search", c.seed) + SEED_ROLLOUT_OFFSET
+    jobs = []
+    for task, context in pairs:
+        condition, perturbation = parse_context(context)
+        jobs.append(
+            Job(
+                name=f"search/seedseq/{task}/{context_id(context)}",
+                env=run.env_factory(),
+                vla=run.vla_factory(),
+                source=partial(closed_loop, sft, c.device),
+                specs=(EpisodeSpec(task, condition, first, perturbation),),
+                rollout=RolloutConfig(progress=False, rng_seed=c.seed),
+                meta={"stage": "search", "source": "sft_closed_loop"},
+            )
+        )
+    results = run.run_jobs(jobs)
+    out = {}
+    for pair, rs in zip(pairs, results, strict=True):
+        r = rs[0]
+        if not r.ok or not r.prompts:
+            raise VlasteerError(
+                f"the seed rollout of {pair} failed ({r.error}); rerun `vlasteer search` to retry it"
+            )
+        out[pair] = list(r.prompts)
+    return out
+
+
+def _candidates(
+    run: RunDir, task: str, context: str, seed_seq: list[str], instruction: str
+) -> dict[str, list[str]]:
+    """The local language set: the seed sequence and its N perturbations (fixed once written)."""
+    path = run.path("search", f"{task}__{context_id(context)}__{run.config.search.mode}_candidates.json")
+    if path.is_file():
+        return json.loads(path.read_text())
+    c = run.config.search
+    if c.mode == "static":
+        # the open-loop baseline: one rewrite of the instruction, held (OpenLoopSequence holds its last element)
+        rewrites = make_perturber(run).perturb([instruction], instruction, c.candidates, seed=run.config.seed)
+        cands = {"seed": [instruction], **{f"cand{i:02d}": list(r) for i, r in enumerate(rewrites)}}
+        write_json(path, cands)
+        return cands
+    from vlasteer.perturber import PerturberError
+
+    try:
+        rewrites = make_perturber(run).perturb(
+            seed_seq, instruction, c.candidates, mode=c.mode, seed=run.config.seed
+        )
+    except PerturberError as err:
+        # an undertrained π^SFT can say things no paraphrase rule covers; the search then ranks the seed alone
+        # rather than stopping the whole run (the warning says how to get a real local language set)
+        print(
+            f"search: warning: {task} @ {context}: {err}. Searching the seed sequence alone; train π^SFT "
+            "longer or use --search.perturber llm.",
+            file=sys.stderr,
+        )
+        rewrites = []
+    cands = {"seed": list(seed_seq)}
+    cands.update({f"cand{i:02d}": list(r) for i, r in enumerate(rewrites)})
+    write_json(path, cands)
+    return cands
+
+
+def _pull_job(
+    run: RunDir, prefix: str, task: str, context: str, arm: str, seqs: dict, first: int, count: int
+):
+    from vlasteer.executor import Job
+    from vlasteer.language_sources import OpenLoopSequence
+    from vlasteer.language_sources import TaskInstruction
+    from vlasteer.rollout import RolloutConfig
+
+    condition, perturbation = parse_context(context)
+    base_seed = stage_seed("search", run.config.seed)
+    offset = BASE_OFFSET if arm == BASE else 0
+    source = TaskInstruction if arm == BASE else partial(OpenLoopSequence, tuple(seqs[arm]))
+    return Job(
+        name=f"{prefix}/{'base' if arm == BASE else arm}",
+        env=run.env_factory(),
+        vla=run.vla_factory(),
+        source=source,
+        specs=tuple(
+            EpisodeSpec(task, condition, base_seed + offset + i, perturbation)
+            for i in range(first, first + count)
+        ),
+        rollout=RolloutConfig(progress=False, rng_seed=run.config.seed),
+        meta={"stage": "search", "arm": arm},
+    )
+
+
+def is_main_search(run: RunDir) -> bool:
+    """The method's own search (trajectory mode, successive halving): it alone writes D_Δ and results.json."""
+    return (run.config.search.mode, run.config.search.arm.method) == ("trajectory", "successive_halving")
+
+
+def results_path(run: RunDir) -> Path:
+    c = run.config.search
+    return run.path(
+        "search", "results.json" if is_main_search(run) else f"results__{c.mode}_{c.arm.method}.json"
+    )
+
+
+def variant(run: RunDir, mode: str) -> RunDir:
+    """The same run searching in another mode (sharing its episode store)."""
+    other = RunDir(dataclasses.replace(run.config, search=dataclasses.replace(run.config.search, mode=mode)))
+    other.__dict__["store"] = run.store
+    return other
+
+
+def run_search(run: RunDir) -> dict[str, Any]:
+    """Every (task, context) search to completion; returns and writes ``results_path(run)``."""
+    from tqdm.auto import tqdm
+
+    from vlasteer.envs.tabletop.tasks import get_task
+
+    t0 = time.perf_counter()
+    c = run.config
+    pairs = [(t, ctx) for t in c.exp.tasks for ctx in c.search.contexts]
+    budget = sum(c.search.arm.sh_budget(c.search.candidates + 1) + c.search.arm.base_rollouts for _ in pairs)
+    header(
+        4,
+        "search",
+        f"{len(pairs)} (task, context) x {c.search.candidates + 1} candidates, "
+        f"{c.search.mode} mode, {c.search.arm.method}, <= {budget} rollouts",
+        rollouts=budget,
+    )
+    seeds = seed_sequences(run, pairs)
+    searches, cands, prefixes = {}, {}, {}
+    for task, context in pairs:
+        _, perturbation = parse_context(context)
+        instruction = get_task(task).instruction_for(perturbation)
+        cands[(task, context)] = _candidates(run, task, context, seeds[(task, context)], instruction)
+        path = _state_path(run, task, context)
+        searches[(task, context)] = (
+            load_search(path) if path.is_file() else make_search(c.search.arm, list(cands[(task, context)]))
+        )
+        prefixes[(task, context)] = _job_prefix(run, task, context)
+    bar = tqdm(desc="search rounds", unit="round", disable=not c.progress, dynamic_ncols=True)
+    while True:
+        work = []
+        for key, s in searches.items():
+            for pull in s.ask():
+                work.append((key, pull))
+        if not work:
+            break
+        jobs = [_pull_job(run, prefixes[k], k[0], k[1], p.arm, cands[k], p.first, p.count) for k, p in work]
+        results = run.run_jobs(jobs)
+        for (key, pull), rs in zip(work, results, strict=True):
+            s = searches[key]
+            for r in rs:  # rollout-index order; a rollout that failed for good is skipped, not counted
+                if r.ok:
+                    s.tell(pull.arm, [bool(r.success)])
+                else:
+                    s.skip(pull.arm)
+        for key, s in searches.items():
+            s.save(_state_path(run, *key))
+        best = max((s.summary() for s in searches.values()), key=lambda m: m["best_delta_hat"])
+        alive = sum(s.summary()["alive"] for s in searches.values())
+        spent = sum(s.spent + s.pulls[BASE] for s in searches.values())
+        bar.set_postfix(alive=alive, spent=spent, best_delta=f"{best['best_delta_hat']:+.2f}")
+        bar.update(1)
+    bar.close()
+    summary = {"method": c.search.arm.method, "mode": c.search.mode, "searches": []}
+    delta_rows = []
+    base_seed = stage_seed("search", c.seed)
+    for (task, context), s in searches.items():
+        best = s.best
+        est = {e.arm: e for e in s.estimates()}
+        condition, perturbation = parse_context(context)
+        entry = {
+            "task": task,
+            "context": context,
+            "seed_sequence": seeds[(task, context)],
+            "best": best,
+            "best_sequence": cands[(task, context)][best],
+            "delta_hat": est[best].delta_hat,
+            "delta_se": est[best].delta_se,
+            "base": {"pulls": s.pulls[BASE], "successes": s.successes[BASE]},
+            "spent": s.spent,
+            "candidates": [
+                {
+                    "id": e.arm,
+                    "sequence_head": _runs(cands[(task, context)][e.arm]),
+                    "pulls": e.pulls,
+                    "success": e.mean,
+                    "success_se": e.se,
+                    "delta_hat": e.delta_hat,
+                    "delta_se": e.delta_se,
+                    "alive": e.alive,
+                }
+                for e in s.estimates()
+            ],
+        }
+        summary["searches"].append(entry)
+        n_best = s.pulls[best] + s.skipped.get(best, 0)
+        for i in range(n_best):
+            delta_rows.append(
+                {
+                    "task": task,
+                    "condition": condition,
+                    "perturbation": perturbation,
+                    "seed": base_seed + i,
+                    "context": context,
+                    "delta_hat": est[best].delta_hat,
+                    "delta_se": est[best].delta_se,
+                }
+            )
+    write_json(results_path(run), summary)
+    if is_main_search(run):
+        write_json(run.path("datasets", "D_delta.json"), {"rows": delta_rows})
+        run.mark_finished("search", time.perf_counter() - t0, searches=len(pairs))
+    for e in summary["searches"]:
+        print(
+            f"search {e['task']} @ {e['context']}: ℓ* = {e['best']} Δ̂ = {e['delta_hat']:+.2f} ± {e['delta_se']:.2f} "
+            f"({e['spent']} candidate + {e['base']['pulls']} base rollouts)",
+            file=sys.stderr,
+        )
+    return summary
+
+
+def _runs(seq: Sequence[str]) -> list[str]:
+    """The distinct phrases of a sequence in order (what a reader wants to see of a candidate)."""
+    out: list[str] = []
+    for p in seq:
+        if not out or out[-1] != p:
+            out.append(p)
+    return out
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    cfg = stage_config(
+        argv, "vlasteer search", "Interactive language search per (task, context) (resumable)."
+    )
+    run_search(open_run(cfg))
+    return 0

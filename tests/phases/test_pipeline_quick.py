@@ -1,0 +1,117 @@
+"""End to end: ``vlasteer pipeline --preset quick`` into a temporary run directory, stopped and resumed.
+
+The run is made once per module: first with ``--stop-after sft``, then to the end, then once more. The
+tests check every stage's outputs, the threshold JSON, every experiment file, and that resuming redid
+no stage and duplicated no rollout.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from vlasteer.phases.pipeline import main as pipeline_main
+from vlasteer.results import load_experiments
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    import torch
+
+    torch.set_num_threads(1)
+    run = tmp_path_factory.mktemp("quick") / "run"
+    args = ["--preset", "quick", "--run", str(run), "--no-progress"]
+    assert pipeline_main([*args, "--stop-after", "sft"]) == 0
+    first = json.loads((run / "stages.json").read_text())
+    keys_after_sft = _store_keys(run)
+    assert pipeline_main(args) == 0
+    full = json.loads((run / "stages.json").read_text())
+    keys_full = _store_keys(run)
+    assert pipeline_main(args) == 0  # everything finished: a no-op
+    again = json.loads((run / "stages.json").read_text())
+    return {
+        "run": run,
+        "first": first,
+        "full": full,
+        "again": again,
+        "keys_after_sft": keys_after_sft,
+        "keys_full": keys_full,
+        "keys_again": _store_keys(run),
+    }
+
+
+def _store_keys(run: Path) -> list[str]:
+    import pandas as pd
+
+    parts = list((run / "store" / "episodes").glob("*.parquet"))
+    return list(pd.concat([pd.read_parquet(p) for p in parts])["key"]) if parts else []
+
+
+def test_stop_after_runs_exactly_the_first_stages(quick_run: dict) -> None:
+    assert set(quick_run["first"]) == {"exp", "narrate", "sft"}
+
+
+def test_every_stage_wrote_its_outputs(quick_run: dict) -> None:
+    run: Path = quick_run["run"]
+    for rel in (
+        "config.json",
+        "datasets/D_exp.json",
+        "datasets/D_nar.npz",
+        "datasets/D_rft.npz",
+        "datasets/D_delta.json",
+        "datasets/D_cal.json",
+        "checkpoints/base/lfp.json",
+        "checkpoints/sft/lfp.json",
+        "checkpoints/rft/lfp.json",
+        "head/head.pt",
+        "head/fit.json",
+        "search/results.json",
+        "threshold.json",
+    ):
+        assert (run / rel).is_file(), rel
+    stages = quick_run["full"]
+    assert {"exp", "narrate", "sft", "search", "rft", "fit_head", "calibrate", "evaluate"} <= set(stages)
+    results = json.loads((run / "search" / "results.json").read_text())
+    for s in results["searches"]:
+        assert s["best"] in {c["id"] for c in s["candidates"]}
+        assert all(c["pulls"] > 0 for c in s["candidates"])  # every candidate got its first-round rollouts
+        assert s["base"]["pulls"] > 0
+
+
+def test_threshold_json_has_alpha_m_k_q_hat(quick_run: dict) -> None:
+    t = json.loads((quick_run["run"] / "threshold.json").read_text())
+    for key in ("alpha", "m", "k", "q_hat", "scores"):
+        assert key in t
+    assert t["alpha"] == 0.25
+    assert len(t["scores"]) == t["n_cal"] > 0
+
+
+def test_every_experiment_has_non_empty_tables(quick_run: dict) -> None:
+    exps = load_experiments(quick_run["run"])
+    assert {"E1", "E2", "E4", "E7", "E8"} <= set(exps)
+    for exp in exps.values():
+        assert exp.tables, exp.id
+        assert all(t.rows for t in exp.tables if t.title != "This run's searches") or exp.id == "E8"
+    e1 = exps["E1"]
+    # every method ran on the same number of episodes per condition (identical seeds)
+    for row in e1.tables[0].rows:
+        ns = {cell.n for cell in row[1:]}
+        assert len(ns) == 1, row
+    e4 = exps["E4"]
+    assert {r["alpha"] for r in e4.series["alpha_sweep"]} >= {0.05, 0.1, 0.4}
+    assert e4.series["success_vs_fpr"]
+
+
+def test_resume_redid_no_stage_and_no_rollout(quick_run: dict) -> None:
+    first, full, again = quick_run["first"], quick_run["full"], quick_run["again"]
+    for stage in first:
+        assert full[stage]["finished_at"] == first[stage]["finished_at"], stage
+    assert again == full
+    keys = quick_run["keys_full"]
+    assert len(keys) == len(set(keys))  # no episode recorded twice
+    assert set(quick_run["keys_after_sft"]) <= set(keys)
+    assert sorted(quick_run["keys_again"]) == sorted(keys)
