@@ -198,3 +198,29 @@ def test_one_source_per_spec_shares_the_batch_and_isolates_faults():
     assert all(not r.ok and "LFP down" in r.error for r in res[3:])
     with pytest.raises(ConfigError, match="one per spec"):
         run_episodes(PointReachEnv(2), PromptedPointVLA(), [TaskInstruction()], specs, progress=False)
+
+
+def test_steered_records_psi_from_an_improvement_gate_and_the_store_keeps_it(tmp_path):
+    from vlasteer.calibration import ImprovementGate
+    from vlasteer.calibration import Threshold
+    from vlasteer.store import EpisodeStore
+    from vlasteer.store import run_stored
+
+    class Head:  # ψ = +1 for "left" tasks, -1 otherwise, read from the features below
+        def predict(self, features):
+            return features[:, 0]
+
+    def features(obs0, tasks):
+        return np.array([[1.0 if t.endswith("left") else -1.0] for t in tasks])
+
+    gate = ImprovementGate(features, Head(), Threshold.fixed(0.0))
+    specs = [EpisodeSpec("reach_left", seed=1), EpisodeSpec("reach_right", seed=2)]
+    source = Steered(ClosedLoopLFP(EchoLanguagePolicy(prefix="steer: ")), gate)
+    res = run(source, specs)
+    assert [(r.gate, r.psi) for r in res] == [(True, 1.0), (False, -1.0)]
+    assert all(r.psi is None for r in run(TaskInstruction(), specs))
+
+    store = EpisodeStore(tmp_path / "store")
+    run_stored(store, "gated", PointReachEnv(num_envs=2), PromptedPointVLA(), source, specs, progress=False)
+    store.flush()
+    assert sorted((r.gate, r.psi) for r in store.results("gated")) == [(False, -1.0), (True, 1.0)]

@@ -77,6 +77,9 @@ class _PerSlot:
     def gate_decision(self, env_id: int) -> bool | None:
         return None
 
+    def gate_score(self, env_id: int) -> float | None:
+        return None
+
     def instruction(self, env_id: int) -> str:
         return self._info[env_id].instruction
 
@@ -197,14 +200,20 @@ class Steered(_PerSlot):
         self.inner = inner
         self.gate = gate
         self._steer: dict[int, bool | None] = {}
+        self._score: dict[int, float | None] = {}
 
     def reset(self, env_id: int, spec: EpisodeSpec, info: EnvInfo) -> None:
         super().reset(env_id, spec, info)
         self.inner.reset(env_id, spec, info)
         self._steer[env_id] = None
+        self._score[env_id] = None
 
     def gate_decision(self, env_id: int) -> bool | None:
         return self._steer.get(env_id)
+
+    def gate_score(self, env_id: int) -> float | None:
+        """ψ(o_0, task) behind the decision, when the gate exposes it (``ImprovementGate.last_scores``)."""
+        return self._score.get(env_id)
 
     def prompts(self, env, env_ids, obs, replan_index) -> list[str]:
         env_ids = list(env_ids)
@@ -219,8 +228,10 @@ class Steered(_PerSlot):
                 raise LanguageSourceError(
                     f"gate returned {len(decisions)} decisions for {len(first)} episodes"
                 )
-            for k, d in zip(first, decisions, strict=True):
+            scores = list(getattr(self.gate, "last_scores", None) or [])
+            for j, (k, d) in enumerate(zip(first, decisions, strict=True)):
                 self._steer[env_ids[k]] = bool(d)
+                self._score[env_ids[k]] = float(scores[j]) if len(scores) == len(first) else None
         out = [self.instruction(i) for i in env_ids]
         steer = [k for k, i in enumerate(env_ids) if self._steer[i]]
         if steer:

@@ -120,6 +120,8 @@ class EpisodeResult:
     """The causes of every faulted attempt, in order (the last one equals ``error`` when it is set)."""
     gate: bool | None = None
     """``Steered`` only: True when the gate chose to steer."""
+    psi: float | None = None
+    """``Steered`` only: the improvement score ψ(o_0, task) behind the decision, when the gate exposes it."""
     subtasks: list[str] | None = None
     """Per replan step: the simulator's ground-truth subtask, when recorded."""
     replan_steps: int = 0
@@ -377,6 +379,7 @@ class _Engine:
             attempts=slot.attempt,
             faults=slot.faults,
             gate=slot.source.gate_decision(i) if slot.source is not None else None,
+            psi=getattr(slot.source, "gate_score", lambda _: None)(i) if slot.source is not None else None,
             subtasks=slot.subtasks if self.record_subtasks else None,
             replan_steps=self.h,
             frames=np.stack(slot.frames) if self.cfg.record_frames and slot.frames else None,

@@ -57,6 +57,7 @@ COLUMNS: dict[str, tuple[str, str]] = {
     "prompts": ("list<string>", "the prompt at every replan step"),
     "subtasks": ("list<string>", "ground-truth subtask at every replan step (null if not recorded)"),
     "gate": ("bool", "steered source only: the gate chose to steer (null otherwise)"),
+    "psi": ("double", "steered source only: the improvement score ψ(o_0, task) behind the decision, or null"),
     "vla_ms": ("list<double>", "per replan step: VLA call wall time"),
     "lfp_ms": ("list<double>", "per replan step: language source wall time"),
     "env_ms": ("list<double>", "per replan step: observe + env step wall time"),
@@ -187,6 +188,7 @@ class EpisodeStore:
             "prompts": list(result.prompts),
             "subtasks": None if result.subtasks is None else list(result.subtasks),
             "gate": result.gate,
+            "psi": None if result.psi is None else float(result.psi),
             "vla_ms": [float(x) for x in result.vla_ms],
             "lfp_ms": [float(x) for x in result.lfp_ms],
             "env_ms": [float(x) for x in result.env_ms],
@@ -290,6 +292,7 @@ def row_to_result(row: dict[str, Any]) -> EpisodeResult:
         return [] if v is None else list(v)
 
     gate = row.get("gate")
+    psi = row.get("psi")
     return EpisodeResult(
         index=int(row["index"]),
         spec=EpisodeSpec(row["task"], row["condition"], int(row["seed"]), row["perturbation"]),
@@ -304,6 +307,7 @@ def row_to_result(row: dict[str, Any]) -> EpisodeResult:
         attempts=int(row["attempts"]),
         faults=lst(row["faults"]),
         gate=None if gate is None or (isinstance(gate, float) and np.isnan(gate)) else bool(gate),
+        psi=None if psi is None or np.isnan(psi) else float(psi),
         subtasks=None if row.get("subtasks") is None else list(row["subtasks"]),
         replan_steps=int(row["replan_steps"]),
     )
