@@ -4,7 +4,10 @@ The built-in VLA on the built-in tabletop. The LFP is a stand-in that replays th
 subtask (the observation carries it, see ``OracleView``) after a sleep of ``--latencies`` ms, so the
 effect of LFP latency is visible and the language itself is the best a perfect LFP could say. The
 built-in LFP has no shipped checkpoint yet (``vlasteer sft`` trains one); ``--lfp DIR`` adds a sync and
-an async arm with a saved one (its real latency and language).
+an async arm with a saved one (its real latency and language). ``--qwen-tiny`` adds a sync and an async
+arm with the Qwen3-VL LFP (``vlasteer.lfps.qwen3vl``) loaded from a tiny randomly initialised checkpoint
+(``vlasteer.testing_qwen.make_tiny_qwen3vl``): the real transformers generate and processor path, with
+language that means nothing, so those arms measure latency and rate, not steering quality.
 Every steered arm uses NR (always steer): the gate runs once per episode and is not what is measured.
 
 Two regimes, because asynchrony only means something against a clock:
@@ -17,6 +20,7 @@ Two regimes, because asynchrony only means something against a clock:
 
 Usage:
     OMP_NUM_THREADS=1 python bench/steering_latency.py --json docs/results/steering_latency.json
+    OMP_NUM_THREADS=1 python bench/steering_latency.py --qwen-tiny --latencies --tasks 2 --episodes 4 --batch-size 2 --repeats 2 --json docs/results/steering_latency_qwen.json
 """
 
 from __future__ import annotations
@@ -36,6 +40,8 @@ class LatencyConfig:
     """Injected LFP latencies (ms per generate call)."""
     episodes: int = 42
     """Episodes per arm and repeat (spread over the training tasks)."""
+    tasks: int | None = None
+    """Use only the first this many training tasks (None: all of them)."""
     batch_size: int = 14
     """Environments stepped together (one batched VLA and LFP call per replan round)."""
     perturbation: str = "sood2"
@@ -52,8 +58,22 @@ class LatencyConfig:
     lfp: str | None = None
     """A saved LFP directory (e.g. from ``vlasteer sft``): adds sync and async arms with its real latency
     (its language, not the oracle's)."""
+    qwen_tiny: bool = False
+    """Add sync and async arms with the Qwen3-VL LFP on a tiny random checkpoint (latency path only)."""
+    qwen_dir: str | None = None
+    """Where to write the tiny Qwen3-VL checkpoint (None: a temporary directory, removed afterwards)."""
     json: str | None = None
     """Write the results here."""
+
+    def __post_init__(self) -> None:
+        from vlasteer.errors import ConfigError
+
+        if self.episodes < 1 or self.batch_size < 1 or self.repeats < 1:
+            raise ConfigError("episodes, batch_size and repeats must each be at least 1")
+        if self.tasks is not None and self.tasks < 1:
+            raise ConfigError(f"tasks must be at least 1 (or omitted for all), got {self.tasks}")
+        if self.qwen_dir is not None and not self.qwen_tiny:
+            raise ConfigError("qwen_dir is only used with --qwen-tiny; add it or drop --qwen-dir")
 
 
 class OracleView:
@@ -140,8 +160,18 @@ def _mean(xs) -> float:
     return float(np.mean(xs)) if xs else math.nan
 
 
-def run_arm(env, vla, arm: str, latency: float | str | None, specs, seed: int, lfp=None) -> dict:
-    """One arm over ``specs``; ``latency`` "lfp" means the real LFP ``lfp`` instead of the stand-in."""
+REAL_LFP_LABELS = {"lfp": "real LFP", "qwen_tiny": "tiny Qwen3-VL"}
+"""``lfp_latency_ms`` values that name a real LFP instead of an injected stand-in latency."""
+
+
+def run_arm(
+    env, vla, arm: str, latency: float | str | None, specs, seed: int, lfp=None, max_steps: int | None = None
+) -> dict:
+    """One arm over ``specs``; a string ``latency`` names a real LFP instead of the stand-in.
+
+    ``lfp`` is that LFP, or a mapping from such names ("lfp", "qwen_tiny") to LFPs.
+    ``max_steps`` caps every episode (None: the environment's own limit).
+    """
     from vlasteer.language_sources import TaskInstruction
     from vlasteer.rollout import run_episodes
     from vlasteer.steer import AsyncLFP
@@ -154,13 +184,13 @@ def run_arm(env, vla, arm: str, latency: float | str | None, specs, seed: int, l
     else:
         source = steered_source(
             SteerConfig(variant="NR", mode=arm, fallback=False),
-            lfp if latency == "lfp" else OracleReplayLFP(latency or 0.0),
+            _real_lfp(lfp, latency) if isinstance(latency, str) else OracleReplayLFP(latency or 0.0),
             always_steer,
         )
     vla.reset_counts()
     t0 = time.perf_counter()
     try:
-        results = run_episodes(env, vla, source, specs, rng_seed=seed, progress=False)
+        results = run_episodes(env, vla, source, specs, rng_seed=seed, max_steps=max_steps, progress=False)
     finally:
         if arm != "vla_only":
             source.close()
@@ -197,6 +227,26 @@ def run_arm(env, vla, arm: str, latency: float | str | None, specs, seed: int, l
     return row
 
 
+def _real_lfp(lfp, name: str):
+    if isinstance(lfp, dict):
+        if name not in lfp:
+            raise KeyError(f"no LFP loaded for arm {name!r} (loaded: {sorted(lfp)})")
+        return lfp[name]
+    if lfp is None:
+        raise ValueError(f"arm {name!r} needs a real LFP; pass lfp=")
+    return lfp
+
+
+def load_tiny_qwen_lfp(directory):
+    """Write a tiny random Qwen3-VL checkpoint to ``directory`` and load it through ``Qwen3VLLFP``."""
+    from vlasteer.lfps.qwen3vl import Qwen3VLLFP
+    from vlasteer.lfps.qwen3vl import Qwen3VLLFPConfig
+    from vlasteer.testing_qwen import make_tiny_qwen3vl
+
+    path = make_tiny_qwen3vl(directory)
+    return Qwen3VLLFP(Qwen3VLLFPConfig(model=str(path), device="cpu", local_files_only=True))
+
+
 def _aggregate(regime: str, arm: str, latency: float | str | None, reps: list[dict]) -> dict:
     """Timings: median over repeats (and the range of the Hz ratio); success: pooled over repeats."""
     n = sum(r["episodes"] for r in reps)
@@ -228,6 +278,9 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(1)
+    import contextlib
+    import tempfile
+
     from tqdm.auto import tqdm
 
     from vlasteer.environment import EpisodeSpec
@@ -242,11 +295,13 @@ def main(argv: list[str] | None = None) -> int:
 
     vla = load_builtin_vla()
 
+    tasks = TRAIN_TASKS[: cfg.tasks] if cfg.tasks is not None else TRAIN_TASKS
+
     def specs_for(rep: int) -> list:
         # every repeat runs new seeds, so success pools over repeats as independent episodes
         return [
             EpisodeSpec(
-                task=TRAIN_TASKS[i % len(TRAIN_TASKS)],
+                task=tasks[i % len(tasks)],
                 condition=cfg.condition,
                 perturbation=cfg.perturbation,
                 seed=TRAIN_SEED_SPACE + 80_000 + cfg.seed * 10_000 + rep * 1000 + i,
@@ -258,12 +313,20 @@ def main(argv: list[str] | None = None) -> int:
     # warm-up: the first torch calls are slow and would bias whichever arm ran first
     run_episodes(env, vla, TaskInstruction(), specs_for(99)[: env.num_envs], rng_seed=999, progress=False)
     arms = [("vla_only", None)] + [(m, lat) for lat in cfg.latencies for m in ("sync", "async")]
-    real_lfp = None
+    real_lfp: dict = {}
     if cfg.lfp is not None:
         from vlasteer.language_policy import load
 
-        real_lfp = load(cfg.lfp, device="cpu")
+        real_lfp["lfp"] = load(cfg.lfp, device="cpu")
         arms += [("sync", "lfp"), ("async", "lfp")]
+    scratch = contextlib.ExitStack()
+    if cfg.qwen_tiny:
+        qwen_dir = cfg.qwen_dir or scratch.enter_context(tempfile.TemporaryDirectory(prefix="tiny-qwen3vl-"))
+        real_lfp["qwen_tiny"] = load_tiny_qwen_lfp(qwen_dir)
+        # one call first: transformers' first generate builds caches and would bias the first qwen arm
+        warm_obs = env.observe()
+        real_lfp["qwen_tiny"].generate(warm_obs, [s.task for s in specs_for(99)[: env.num_envs]])
+        arms += [("sync", "qwen_tiny"), ("async", "qwen_tiny")]
     period = vla.metadata.replan_steps / CONTROL_HZ
     runs: dict[tuple, list[dict]] = {}
     bar = tqdm(total=len(arms) * len(cfg.regimes) * cfg.repeats, desc="E6 arms", unit="arm")
@@ -283,6 +346,7 @@ def main(argv: list[str] | None = None) -> int:
                 bar.set_postfix(regime=regime, rep=rep, arm=arm, latency=latency)
                 bar.update(1)
     bar.close()
+    scratch.close()
     rows = [_aggregate(regime, arm, latency, reps) for (regime, arm, latency), reps in runs.items()]
     for regime in cfg.regimes:
         print(
@@ -297,7 +361,13 @@ def main(argv: list[str] | None = None) -> int:
             if r["regime"] != regime:
                 continue
             lat = r["lfp_latency_ms"]
-            lat = "-" if lat is None else ("real LFP" if lat == "lfp" else f"{lat:.0f} ms")
+            lat = (
+                "-"
+                if lat is None
+                else REAL_LFP_LABELS.get(lat, lat)
+                if isinstance(lat, str)
+                else f"{lat:.0f} ms"
+            )
             stale = f"{r['staleness_replans']:.1f}" if "staleness_replans" in r else "-"
             print(
                 f"| {r['arm']} | {lat} | {r['vla_ms']:.1f} | {r['lfp_ms_critical_path']:.1f} | {r['total_ms']:.1f} | "
@@ -313,7 +383,14 @@ def main(argv: list[str] | None = None) -> int:
                 "experiment": "E6",
                 "machine": "shared 2-core CPU (other engineers running), 1 torch thread",
                 "lfp": "OracleReplayLFP: the simulator's oracle subtask after an injected sleep (built-in LFP has no shipped checkpoint)"
-                + (f"; arms with lfp_latency_ms='lfp' use the saved LFP {cfg.lfp}" if cfg.lfp else ""),
+                + (f"; arms with lfp_latency_ms='lfp' use the saved LFP {cfg.lfp}" if cfg.lfp else "")
+                + (
+                    "; arms with lfp_latency_ms='qwen_tiny' use Qwen3VLLFP (default Qwen3VLLFPConfig, cpu, fp32) "
+                    "on make_tiny_qwen3vl's randomly initialised checkpoint: its success measures nothing "
+                    "about steering quality"
+                    if cfg.qwen_tiny
+                    else ""
+                ),
                 "vla": "built-in VLA (shipped checkpoint)",
                 "paced_period_ms": period * 1e3,
                 "config": cfg,
