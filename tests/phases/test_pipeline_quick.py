@@ -115,3 +115,13 @@ def test_resume_redid_no_stage_and_no_rollout(quick_run: dict) -> None:
     assert len(keys) == len(set(keys))  # no episode recorded twice
     assert set(quick_run["keys_after_sft"]) <= set(keys)
     assert sorted(quick_run["keys_again"]) == sorted(keys)
+
+
+def test_report_shows_base_vs_steered_clips_from_evaluation(quick_run: dict) -> None:
+    """Evaluation keeps frames of VLA and CP episodes on the nominal instruction, so the report pairs them."""
+    from vlasteer.report import build_report
+
+    report = build_report(quick_run["run"], quick_run["run"] / "report_check")
+    assert report.clips, "no side-by-side clip: evaluation stored no frames for the VLA/CP pairs"
+    assert all(clip.path.is_file() and clip.path.stat().st_size > 0 for clip in report.clips)
+    assert "data:image/gif;base64," in report.html.read_text()

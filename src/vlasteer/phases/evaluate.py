@@ -102,6 +102,9 @@ def rollouts(run: RunDir) -> dict[tuple[str, str, str, str], list[Any]]:
         (m, combo, e.compose_rollouts) for m in e.compose_methods if m not in NOT_BUILT for combo in compose
     ]
     rollout = RolloutConfig(progress=False, rng_seed=c.seed)
+    # Same seeds across methods, so a framed VLA episode and a framed CP episode of one spec make a
+    # side-by-side clip in the report; only the nominal instruction is framed, to keep the store small.
+    framed = RolloutConfig(progress=False, rng_seed=c.seed, record_frames=True)
     vlas = {m: run.vla_factory() for m, _, _ in plan}
     if "vla_sft" in vlas:
         from vlasteer.phases.factories import builtin_vla
@@ -115,7 +118,7 @@ def rollouts(run: RunDir) -> dict[tuple[str, str, str, str], list[Any]]:
             vla=vlas[m],
             source=source_factory(run, m),
             specs=tuple(EpisodeSpec(task, cond, first + i, pert) for i in range(n)),
-            rollout=rollout,
+            rollout=framed if m in e.clip_methods and pert == "nominal" else rollout,
             meta={"stage": "evaluate", "method": m},
         )
         for m, (cond, pert, task), n in plan

@@ -225,6 +225,8 @@ class EvaluateConfig:
     """Methods run on the Compose tasks."""
     sweep_splits: int = 5
     """E4: random calibration/test splits of the α sweep."""
+    clip_methods: tuple[str, ...] = ("vla", "cp")
+    """Methods whose nominal-instruction episodes keep agent-view frames, for the report's base-vs-steered clips."""
     ablation: bool = False
     """E5: also search with static rewrites and phrase-level perturbations, and replay each variant's ℓ*."""
     ablation_rollouts: int = 50
