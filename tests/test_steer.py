@@ -128,6 +128,27 @@ def test_rollout_path_records_the_decision_and_every_l_t():
             assert set(r.prompts) == {r.instruction}
 
 
+def test_rollout_path_puts_psi_into_the_episode_record():
+    from vlasteer.calibration import ImprovementGate
+    from vlasteer.calibration import Threshold
+
+    class Head:
+        def predict(self, features):
+            return features[:, 0]
+
+    def features(observations, tasks):
+        return np.array([[0.5 if "left" in t else -0.5] for t in tasks])
+
+    gate = ImprovementGate(features, Head(), Threshold.fixed(0.0))
+    source = steered_source(SteerConfig(variant="RFT"), FakeLFP(), gate)
+    specs = point_specs(6)
+    results = run_episodes(PointReachEnv(3), PromptedPointVLA(), source, specs, progress=False)
+    for r in results:
+        expected = 0.5 if "left" in r.instruction else -0.5
+        assert r.psi == pytest.approx(expected) == source.record_for(r.spec).psi
+        assert r.gate == (expected >= 0)
+
+
 def test_budget_lfp_failure_forwards_the_instruction_and_logs_why():
     lfp = FakeLFP()
     steerer = _steerer("NR", lfp, budget_ms=500)

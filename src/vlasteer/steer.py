@@ -264,6 +264,11 @@ class SteeredSource(Steered):
         """The running episode's record in ``slot``."""
         return self._current.get(slot)
 
+    def gate_score(self, env_id: int) -> float | None:
+        # The guarded gate hides the user gate's ``last_scores`` from ``Steered``; ψ lives in the record.
+        rec = self._current.get(env_id)
+        return None if rec is None else rec.psi
+
     def record_for(self, spec: EpisodeSpec) -> SteerRecord | None:
         """The newest record of the episode ``spec`` (a retried episode has one per attempt)."""
         return next((r for r in reversed(self.records) if r.spec == spec), None)
