@@ -25,13 +25,21 @@ Usage:
 
 from __future__ import annotations
 
-import math
 import sys
 import time
-from collections.abc import Sequence
 from dataclasses import dataclass
 
-import numpy as np
+# the measuring core lives in the package (``vlasteer evaluate`` writes E6 with it); re-exported here
+from vlasteer.latency import REAL_LFP_LABELS  # noqa: F401
+from vlasteer.latency import OracleReplayLFP  # noqa: F401
+from vlasteer.latency import OracleView
+from vlasteer.latency import PacedVLA  # noqa: F401
+from vlasteer.latency import _real_lfp  # noqa: F401
+from vlasteer.latency import aggregate as _aggregate  # noqa: F401
+from vlasteer.latency import load_tiny_qwen_lfp
+from vlasteer.latency import markdown
+from vlasteer.latency import measure
+from vlasteer.latency import run_arm  # noqa: F401
 
 
 @dataclass(frozen=True)
@@ -76,195 +84,6 @@ class LatencyConfig:
             raise ConfigError("qwen_dir is only used with --qwen-tiny; add it or drop --qwen-dir")
 
 
-class OracleView:
-    """A ``VecEnv`` wrapper whose observations also carry ``oracle_subtask`` (B,) str for the stand-in LFP."""
-
-    def __init__(self, env) -> None:
-        self.env = env
-
-    def __getattr__(self, name):
-        return getattr(self.env, name)
-
-    @property
-    def num_envs(self) -> int:
-        return self.env.num_envs
-
-    @property
-    def action_dim(self) -> int:
-        return self.env.action_dim
-
-    def reset(self, specs, env_ids=None) -> None:
-        self.env.reset(specs, env_ids)
-
-    def step(self, actions):
-        return self.env.step(actions)
-
-    def info(self, env_id):
-        return self.env.info(env_id)
-
-    def current_subtask(self, env_ids=None):
-        return self.env.current_subtask(env_ids)
-
-    def observe(self, env_ids=None):
-        obs = dict(self.env.observe(env_ids))
-        obs["oracle_subtask"] = np.array(self.env.current_subtask(env_ids))
-        return obs
-
-
-class OracleReplayLFP:
-    """The stand-in LFP: sleeps ``latency_ms`` per call, then says the oracle subtask of each observation."""
-
-    def __init__(self, latency_ms: float) -> None:
-        self.latency_s = latency_ms / 1e3
-
-    def generate(self, observations, tasks: Sequence[str]) -> list[str]:
-        if self.latency_s:
-            time.sleep(self.latency_s)
-        return [str(s) for s in observations["oracle_subtask"]]
-
-
-class PacedVLA:
-    """The VLA, with each call held until ``period_s`` has passed since the previous one (a robot's clock).
-
-    It counts calls (one per batched replan round) and the time spent waiting for the clock, so the
-    table can report the VLA's own time and the rounds per second.
-    """
-
-    def __init__(self, vla, period_s: float = 0.0) -> None:
-        self.vla = vla
-        self.period_s = period_s
-        self._last: float | None = None
-        self.calls = 0
-        self.wait_ms: list[float] = []
-
-    def reset_counts(self) -> None:
-        self._last, self.calls, self.wait_ms = None, 0, []
-
-    @property
-    def metadata(self):
-        return self.vla.metadata
-
-    def infer(self, observations, prompts, noise_seeds=None):
-        if self._last is not None:
-            wait = self._last + self.period_s - time.perf_counter()
-            if wait > 0:
-                time.sleep(wait)
-                self.wait_ms.append(wait * 1e3)
-        self._last = time.perf_counter()
-        self.calls += 1
-        return self.vla.infer(observations, prompts, noise_seeds)
-
-
-def _mean(xs) -> float:
-    xs = [x for x in xs if x is not None and math.isfinite(x)]
-    return float(np.mean(xs)) if xs else math.nan
-
-
-REAL_LFP_LABELS = {"lfp": "real LFP", "qwen_tiny": "tiny Qwen3-VL"}
-"""``lfp_latency_ms`` values that name a real LFP instead of an injected stand-in latency."""
-
-
-def run_arm(
-    env, vla, arm: str, latency: float | str | None, specs, seed: int, lfp=None, max_steps: int | None = None
-) -> dict:
-    """One arm over ``specs``; a string ``latency`` names a real LFP instead of the stand-in.
-
-    ``lfp`` is that LFP, or a mapping from such names ("lfp", "qwen_tiny") to LFPs.
-    ``max_steps`` caps every episode (None: the environment's own limit).
-    """
-    from vlasteer.language_sources import TaskInstruction
-    from vlasteer.rollout import run_episodes
-    from vlasteer.steer import AsyncLFP
-    from vlasteer.steer import SteerConfig
-    from vlasteer.steer import always_steer
-    from vlasteer.steer import steered_source
-
-    if arm == "vla_only":
-        source = TaskInstruction()
-    else:
-        source = steered_source(
-            SteerConfig(variant="NR", mode=arm, fallback=False),
-            _real_lfp(lfp, latency) if isinstance(latency, str) else OracleReplayLFP(latency or 0.0),
-            always_steer,
-        )
-    vla.reset_counts()
-    t0 = time.perf_counter()
-    try:
-        results = run_episodes(env, vla, source, specs, rng_seed=seed, max_steps=max_steps, progress=False)
-    finally:
-        if arm != "vla_only":
-            source.close()
-    wall = time.perf_counter() - t0
-    ok = [r for r in results if r.ok]
-    n, k = len(ok), sum(r.success for r in ok)
-    p = k / n if n else math.nan
-    # one batched replan round = one VLA call; every running episode replans once per round
-    wait = sum(vla.wait_ms) / max(1, vla.calls)
-    row = {
-        "arm": arm,
-        "lfp_latency_ms": latency,
-        "episodes": n,
-        "errors": len(results) - n,
-        "success": p,
-        "success_se": math.sqrt(p * (1 - p) / n) if n else math.nan,
-        "mean_success_length": _mean([r.length for r in ok if r.success]),
-        "vla_ms": _mean([x for r in ok for x in r.vla_ms]) - wait,
-        "robot_clock_wait_ms": wait,
-        "lfp_ms_critical_path": _mean([x for r in ok for x in r.lfp_ms]),
-        "env_ms": _mean([x for r in ok for x in r.env_ms]),
-        "wall_s": wall,
-        "replan_rounds": vla.calls,
-    }
-    # total: wall time per replan round, everything included (VLA, LFP on the path, env, clock waits)
-    row["total_ms"] = wall * 1e3 / max(1, vla.calls)
-    row["replan_hz"] = vla.calls / wall if wall else math.nan
-    if arm == "async":
-        inner = source.inner.source
-        assert isinstance(inner, AsyncLFP)
-        row["lfp_ms_off_path"] = _mean(inner.generate_ms)
-        row["staleness_replans"] = _mean(inner.staleness)
-        row["first_steps_on_instruction"] = sum(r.prompts[0] == r.instruction for r in ok)
-    return row
-
-
-def _real_lfp(lfp, name: str):
-    if isinstance(lfp, dict):
-        if name not in lfp:
-            raise KeyError(f"no LFP loaded for arm {name!r} (loaded: {sorted(lfp)})")
-        return lfp[name]
-    if lfp is None:
-        raise ValueError(f"arm {name!r} needs a real LFP; pass lfp=")
-    return lfp
-
-
-def load_tiny_qwen_lfp(directory):
-    """Write a tiny random Qwen3-VL checkpoint to ``directory`` and load it through ``Qwen3VLLFP``."""
-    from vlasteer.lfps.qwen3vl import Qwen3VLLFP
-    from vlasteer.lfps.qwen3vl import Qwen3VLLFPConfig
-    from vlasteer.testing_qwen import make_tiny_qwen3vl
-
-    path = make_tiny_qwen3vl(directory)
-    return Qwen3VLLFP(Qwen3VLLFPConfig(model=str(path), device="cpu", local_files_only=True))
-
-
-def _aggregate(regime: str, arm: str, latency: float | str | None, reps: list[dict]) -> dict:
-    """Timings: median over repeats (and the range of the Hz ratio); success: pooled over repeats."""
-    n = sum(r["episodes"] for r in reps)
-    k = sum(round(r["success"] * r["episodes"]) for r in reps)
-    p = k / n if n else math.nan
-    row = {"regime": regime, "arm": arm, "lfp_latency_ms": latency, "repeats": len(reps), "episodes": n}
-    row["errors"] = sum(r["errors"] for r in reps)
-    row["success"] = p
-    row["success_se"] = math.sqrt(p * (1 - p) / n) if n else math.nan
-    for key in reps[0]:
-        if key not in row and isinstance(reps[0][key], (int, float)) and reps[0][key] is not None:
-            row[key] = float(np.median([r[key] for r in reps]))
-    row["hz_vs_vla_only_min"] = min(r["hz_vs_vla_only"] for r in reps)
-    row["hz_vs_vla_only_max"] = max(r["hz_vs_vla_only"] for r in reps)
-    row["per_repeat"] = reps
-    return row
-
-
 def main(argv: list[str] | None = None) -> int:
     from vlasteer.config import parse
     from vlasteer.config import write_json
@@ -280,8 +99,6 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     import contextlib
     import tempfile
-
-    from tqdm.auto import tqdm
 
     from vlasteer.environment import EpisodeSpec
     from vlasteer.envs.tabletop import CONTROL_HZ
@@ -328,52 +145,25 @@ def main(argv: list[str] | None = None) -> int:
         real_lfp["qwen_tiny"].generate(warm_obs, [s.task for s in specs_for(99)[: env.num_envs]])
         arms += [("sync", "qwen_tiny"), ("async", "qwen_tiny")]
     period = vla.metadata.replan_steps / CONTROL_HZ
-    runs: dict[tuple, list[dict]] = {}
-    bar = tqdm(total=len(arms) * len(cfg.regimes) * cfg.repeats, desc="E6 arms", unit="arm")
     t0 = time.perf_counter()
-    for regime in cfg.regimes:
-        runner = PacedVLA(vla, 0.0 if regime == "free" else period)
-        for rep in range(cfg.repeats):
-            # arms interleaved within a repeat: load from other processes drifts over minutes
-            order = arms if rep % 2 == 0 else arms[:1] + arms[:0:-1]
-            base_hz = None
-            for arm, latency in order:
-                run = run_arm(env, runner, arm, latency, specs_for(rep), cfg.seed + rep, real_lfp)
-                if arm == "vla_only":
-                    base_hz = run["replan_hz"]
-                run["hz_vs_vla_only"] = run["replan_hz"] / base_hz
-                runs.setdefault((regime, arm, latency), []).append(run)
-                bar.set_postfix(regime=regime, rep=rep, arm=arm, latency=latency)
-                bar.update(1)
-    bar.close()
+    rows = measure(
+        env,
+        vla,
+        arms,
+        specs_for,
+        regimes=cfg.regimes,
+        repeats=cfg.repeats,
+        period_s=period,
+        seed=cfg.seed,
+        lfp=real_lfp,
+    )
     scratch.close()
-    rows = [_aggregate(regime, arm, latency, reps) for (regime, arm, latency), reps in runs.items()]
     for regime in cfg.regimes:
         print(
             f"\nregime: {regime}"
             + (f" (each replan round >= {period * 1e3:.0f} ms)" if regime == "paced" else "")
         )
-        print(
-            "| arm | LFP latency | VLA ms | LFP ms (path) | total ms | replan Hz | Hz vs VLA-only | success ± s.e. | staleness |"
-        )
-        print("|---|---|---|---|---|---|---|---|---|")
-        for r in rows:
-            if r["regime"] != regime:
-                continue
-            lat = r["lfp_latency_ms"]
-            lat = (
-                "-"
-                if lat is None
-                else REAL_LFP_LABELS.get(lat, lat)
-                if isinstance(lat, str)
-                else f"{lat:.0f} ms"
-            )
-            stale = f"{r['staleness_replans']:.1f}" if "staleness_replans" in r else "-"
-            print(
-                f"| {r['arm']} | {lat} | {r['vla_ms']:.1f} | {r['lfp_ms_critical_path']:.1f} | {r['total_ms']:.1f} | "
-                f"{r['replan_hz']:.1f} | {r['hz_vs_vla_only']:.2f} ({r['hz_vs_vla_only_min']:.2f}-{r['hz_vs_vla_only_max']:.2f}) | "
-                f"{r['success']:.3f} ± {r['success_se']:.3f} | {stale} |"
-            )
+        print(markdown(rows, regime))
     seconds = time.perf_counter() - t0
     print(f"{seconds:.0f} s")
     if cfg.json is not None:

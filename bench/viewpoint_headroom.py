@@ -61,7 +61,9 @@ def main() -> None:
     for label, change in VARIANTS.items():
         name = "viewpoint" if not change else "bench_" + label.split(" ")[0]
         conditions.CONDITIONS[name] = dataclasses.replace(shipped, name=name, **change)
-        specs = [EpisodeSpec(t, name, SEED0 + i, "nominal") for t in TRAIN_TASKS for i in range(args.episodes)]
+        specs = [
+            EpisodeSpec(t, name, SEED0 + i, "nominal") for t in TRAIN_TASKS for i in range(args.episodes)
+        ]
         t0 = time.time()
         rates = {}
         for prompting, source in (("instruction", TaskInstruction()), ("oracle", OracleSubtasks())):
@@ -69,7 +71,9 @@ def main() -> None:
             rates[prompting] = np.array([r.success for r in res], float).reshape(len(TRAIN_TASKS), -1).mean(1)
         row = {
             "variant": label,
-            "condition": {k: v for k, v in dataclasses.asdict(conditions.CONDITIONS[name]).items() if k != "name"},
+            "condition": {
+                k: v for k, v in dataclasses.asdict(conditions.CONDITIONS[name]).items() if k != "name"
+            },
             "per_task": {
                 t: {"instruction": float(a), "oracle": float(b)}
                 for t, a, b in zip(TRAIN_TASKS, rates["instruction"], rates["oracle"], strict=True)

@@ -404,3 +404,32 @@ def test_example_flag_writes_and_reports_a_labelled_fixture(tmp_path, capsys):
     assert "steering refused" in text  # with one clip, the refused episode is the one shown
     with pytest.raises(ConfigError, match="clips"):
         ReportConfig(clips=-1)
+
+
+def test_scaling_claim_compares_the_smallest_rft_with_the_largest_vla_sft():
+    """A run with sizes other than the paper's 10/30/50 (demo: 3, 10) still gets a verdict, on its own ends."""
+    from vlasteer.results import Experiment
+    from vlasteer.results import Table
+
+    def curve(means):
+        return {
+            setting: [
+                {"rollouts": k, "mean": m, "se": 0.02, "n": 100} for k, m in zip((3, 10), means, strict=True)
+            ]
+            for setting in ("nominal", "visual", "semantic")
+        }
+
+    def claim(rft, sft):
+        exp = Experiment(
+            "E3",
+            "scaling",
+            tables=(Table("t", ("method",), ()),),
+            series={"scaling": {"RFT": curve(rft), "VLA-SFT": curve(sft)}},
+        )
+        return next(c for c in evaluate_claims({"E3": exp}) if c.id == "Q1-scaling")
+
+    held = claim((0.60, 0.70), (0.30, 0.55))  # RFT@3 60 % against VLA-SFT@10 55 %
+    assert held.verdict == HELD
+    assert "RFT with 3 successful rollouts" in held.statement
+    assert "VLA-SFT@10" in held.evidence
+    assert claim((0.40, 0.70), (0.30, 0.55)).verdict == NOT_HELD  # RFT@3 below VLA-SFT@10 by > 1 s.e.

@@ -92,10 +92,11 @@ def test_threshold_json_has_alpha_m_k_q_hat(quick_run: dict) -> None:
 
 def test_every_experiment_has_non_empty_tables(quick_run: dict) -> None:
     exps = load_experiments(quick_run["run"])
-    assert {"E1", "E2", "E4", "E7", "E8"} <= set(exps)
+    assert set(exps) == {"E1", "E2", "E3", "E4", "E5", "E6", "E7", "E8"}
     for exp in exps.values():
         assert exp.tables, exp.id
-        assert all(t.rows for t in exp.tables if t.title != "This run's searches") or exp.id == "E8"
+        for table in exp.tables:
+            assert table.rows, f"{exp.id}: table {table.title!r} is empty"
     e1 = exps["E1"]
     # every method ran on the same number of episodes per condition (identical seeds)
     for row in e1.tables[0].rows:
@@ -104,6 +105,60 @@ def test_every_experiment_has_non_empty_tables(quick_run: dict) -> None:
     e4 = exps["E4"]
     assert {r["alpha"] for r in e4.series["alpha_sweep"]} >= {0.05, 0.1, 0.4}
     assert e4.series["success_vs_fpr"]
+
+
+def test_e3_compares_rft_and_vla_sft_at_every_size_and_setting(quick_run: dict) -> None:
+    from vlasteer.report import data
+
+    run: Path = quick_run["run"]
+    exp = load_experiments(run)["E3"]
+    curves = data.scaling(exp)
+    assert set(curves) == {"RFT", "VLA-SFT"}
+    ns = set()
+    for by in curves.values():
+        assert set(by) == {"nominal", "visual", "semantic"}
+        for points in by.values():
+            assert sorted(points) == [1, 3]  # the quick preset's sizes; 3 is K'
+            ns |= {c.n for c in points.values()}
+    assert len(ns) == 1
+    assert ns.pop() > 0
+    # the subset models are cached for a rerun; at s = K' the run's own π^RFT and π^VLA-SFT are reused
+    assert (run / "checkpoints" / "scaling" / "rft_1" / "lfp.json").is_file()
+    assert (run / "checkpoints" / "scaling" / "vla_sft_1.pt").is_file()
+    assert not (run / "checkpoints" / "scaling" / "rft_3").exists()
+    training = exp.series["training"]
+    assert training["1"]["rft_steps"] <= training["3"]["rft_steps"]
+    assert training["1"]["vla_sft_steps"] <= training["3"]["vla_sft_steps"]
+
+
+def test_e5_replays_every_search_variant(quick_run: dict) -> None:
+    from vlasteer.report import data
+
+    exp = load_experiments(quick_run["run"])["E5"]
+    cells = data.ablation(exp)
+    assert set(cells) == {"open_loop", "phrase", "trajectory"}
+    assert len({c.n for c in cells.values()}) == 1  # the same fresh seeds for every variant
+
+
+def test_e6_times_vla_only_sync_and_async_in_both_regimes(quick_run: dict) -> None:
+    from vlasteer.report import data
+
+    exp = load_experiments(quick_run["run"])["E6"]
+    rows = {(r["config"], r["regime"]): r for r in exp.series["latency"]}
+    configs = ("VLA only", "steered sync", "steered async")
+    assert set(rows) == {(c, g) for c in configs for g in ("free", "paced")}
+    for r in rows.values():
+        assert r["total_ms"] > 0
+        assert r["replan_hz"] > 0
+        assert r["n"] > 0
+    for g in ("free", "paced"):
+        assert rows[("VLA only", g)]["lfp_ms"] is None
+        assert rows[("steered sync", g)]["lfp_ms"] > 0  # sync waits for π^RFT on every replan step
+        assert rows[("steered async", g)]["lfp_ms_off_path"] > 0
+    # paced: every replan round takes at least the robot's period
+    period = exp.series["paced_period_ms"]
+    assert all(rows[(c, "paced")]["total_ms"] >= 0.9 * period for c in configs)
+    assert len(data.latency(exp)) == 6
 
 
 def test_resume_redid_no_stage_and_no_rollout(quick_run: dict) -> None:
@@ -125,3 +180,19 @@ def test_report_shows_base_vs_steered_clips_from_evaluation(quick_run: dict) -> 
     assert report.clips, "no side-by-side clip: evaluation stored no frames for the VLA/CP pairs"
     assert all(clip.path.is_file() and clip.path.stat().st_size > 0 for clip in report.clips)
     assert "data:image/gif;base64," in report.html.read_text()
+
+
+def test_report_renders_e3_e5_e6_and_decides_their_claims(quick_run: dict) -> None:
+    from vlasteer.report import build_report
+
+    out = quick_run["run"] / "report_e3e5e6"
+    report = build_report(quick_run["run"], out)
+    assert not report.missing, report.missing
+    assert (out / "e3_data_scaling.png").is_file()
+    assert (out / "e6_latency.png").is_file()
+    md = (out / "report.md").read_text()
+    for heading in ("E3", "E5", "E6"):
+        assert heading in md
+    claims = {c["id"]: c for c in json.loads((out / "claims.json").read_text())["claims"]}
+    for cid in ("Q1-scaling", "Q3-open-loop", "Q3-phrase"):
+        assert claims[cid]["verdict"] in ("held", "did not hold"), claims[cid]

@@ -3,20 +3,26 @@
 from __future__ import annotations
 
 import itertools
+import json
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
 
 from vlasteer.config import write_json
+from vlasteer.envs.tabletop.tasks import get_task
 from vlasteer.errors import ConfigError
 from vlasteer.errors import UnknownNameError
+from vlasteer.phases.benchmarks import LiberoEnvOptions
 from vlasteer.phases.presets import PRESETS
 from vlasteer.phases.presets import CalibrateConfig
 from vlasteer.phases.presets import ExpConfig
+from vlasteer.phases.presets import NarrateConfig
 from vlasteer.phases.presets import PipelineConfig
 from vlasteer.phases.presets import from_dict
 from vlasteer.phases.presets import load_snapshot
 from vlasteer.phases.presets import parse_context
+from vlasteer.phases.rundir import RunDir
 from vlasteer.phases.rundir import open_run
 from vlasteer.phases.rundir import stage_config
 from vlasteer.phases.rundir import stage_seed
@@ -56,12 +62,133 @@ def test_a_stage_command_needs_a_run_directory() -> None:
 
 def test_bad_values_name_the_field() -> None:
     with pytest.raises(UnknownNameError, match="viewpiont"):
-        ExpConfig(condition="viewpiont")
+        PipelineConfig(exp=ExpConfig(condition="viewpiont"))
     with pytest.raises(ConfigError, match=r"calibrate\.alpha"):
         CalibrateConfig(alpha=1.5)
     with pytest.raises(UnknownNameError):
-        parse_context("viewpoint/sood9")
-    assert parse_context("lighting") == ("lighting", "nominal")
+        parse_context("viewpoint/sood9", "tabletop")
+    assert parse_context("lighting", "tabletop") == ("lighting", "nominal")
+
+
+def test_names_are_checked_against_the_chosen_benchmark() -> None:
+    libero = PRESETS["libero-ood"]
+    # a tabletop name in a LIBERO run: did-you-mean against LIBERO's names, and where to start from
+    with pytest.raises(UnknownNameError, match=r"visual_viewpoint.*libero-ood"):
+        replace(libero, exp=replace(libero.exp, condition="visual_viewpont"))
+    with pytest.raises(UnknownNameError, match="task3"):
+        replace(libero, exp=replace(libero.exp, tasks=("task33",)))
+    with pytest.raises(UnknownNameError, match="cube_sort"):
+        replace(libero, evaluate=replace(libero.evaluate, compose_tasks=("cube_sort",)))
+    with pytest.raises(UnknownNameError, match="context condition"):
+        replace(libero, search=replace(libero.search, contexts=("viewpoint/nominal",)))
+    # and a LIBERO name in a tabletop run
+    with pytest.raises(UnknownNameError, match="visual_scene"):
+        PipelineConfig(calibrate=CalibrateConfig(conditions=("visual_scene",)))
+    assert parse_context("visual_scene/sood2", "libero") == ("visual_scene", "sood2")
+    with pytest.raises(ConfigError, match="CONDITION/PERTURBATION"):
+        parse_context("a/b/c")
+
+
+def test_libero_runs_need_a_vlm_narrator_and_an_openpi_vla() -> None:
+    libero = PRESETS["libero-ood"]
+    with pytest.raises(ConfigError, match=r"oracle.*ground-truth subtasks"):
+        replace(libero, narrate=NarrateConfig(narrator="oracle"))
+    with pytest.raises(ConfigError, match="--vla openpi"):
+        replace(libero, vla="builtin")
+    with pytest.raises(ConfigError, match="vla_url"):
+        replace(libero, vla_url="ftp://gpu-box")
+
+
+def test_libero_ood_preset_has_the_papers_sizes_and_protocol() -> None:
+    p = PRESETS["libero-ood"]
+    assert (p.env, p.vla, p.sft.backend, p.narrate.narrator, p.search.perturber) == (
+        "libero",
+        "openpi",
+        "qwen3vl",
+        "vlm",
+        "llm",
+    )
+    assert p.exp.tasks == tuple(f"task{i}" for i in range(10))
+    assert p.exp.rollouts == 50
+    assert p.exp.condition == "visual_viewpoint"
+    assert p.search.contexts == ("visual_viewpoint/nominal",)
+    assert p.search.candidates == 16
+    assert (p.search.arm.initial_rollouts, p.search.arm.keep_top, p.search.arm.extra_rollouts) == (25, 8, 75)
+    assert p.rft.rollouts == 50
+    assert p.calibrate.rollouts == 20
+    # calibration is held out: neither the LFP's training scene nor its nominal instruction
+    assert p.exp.condition not in p.calibrate.conditions
+    assert "nominal" not in p.calibrate.perturbations
+    assert set(p.evaluate.conditions) == {
+        "libero10",
+        "visual_scene",
+        "visual_viewpoint",
+        "visual_scene_viewpoint",
+    }
+    assert p.evaluate.perturbations == ("nominal", "sood1", "sood2", "sood3", "sood4")
+    assert p.evaluate.compose_tasks == tuple(f"compose{i}" for i in range(10, 23))
+    assert p.evaluate.rollouts == p.evaluate.compose_rollouts == 50
+    assert p.libero.max_steps == 520
+
+
+def test_missing_inputs_are_listed_in_one_error(tmp_path: Path) -> None:
+    p = replace(PRESETS["libero-ood"], run=tmp_path / "run")
+    with pytest.raises(ConfigError) as info:
+        open_run(p)
+    message = str(info.value)
+    assert "4 more input" in message
+    for flag in ("--vla-url", "--sft.model", "--narrate.endpoint", "--search.endpoint"):
+        assert flag in message
+    assert not (tmp_path / "run").exists()  # nothing written before the inputs are there
+    given = replace(p, vla_url="ws://127.0.0.1:9", narrate=replace(p.narrate, endpoint="http://x/v1"))
+    assert [m.split()[0] for m in given.missing_inputs()] == ["--sft.model", "--search.endpoint"]
+
+
+def test_config_is_an_alias_of_preset(tmp_path: Path) -> None:
+    argv = ["--run", str(tmp_path / "r"), "--vla-url", "ws://127.0.0.1:9", "--sft.model", str(tmp_path)]
+    argv += ["--narrate.endpoint", "http://127.0.0.1:9/v1", "--search.endpoint", "http://127.0.0.1:9/v1"]
+    by_config = stage_config(["--config", "libero-ood", *argv], "vlasteer pipeline", "x", require_run=False)
+    by_preset = stage_config(["--preset=libero-ood", *argv], "vlasteer pipeline", "x", require_run=False)
+    assert by_config == by_preset
+    assert (by_config.env, by_config.vla_url, by_config.sft.model) == (
+        "libero",
+        "ws://127.0.0.1:9",
+        str(tmp_path),
+    )
+    assert by_config.missing_inputs() == []
+    with pytest.raises(UnknownNameError, match="libero-ood"):
+        stage_config(["--config", "libero-odd", *argv], "vlasteer pipeline", "x", require_run=False)
+
+
+def test_an_old_tabletop_snapshot_loads_as_tabletop(tmp_path: Path) -> None:
+    """Snapshots written before the env field existed have no env, vla or libero keys: they are tabletop runs."""
+    old = _plain(PRESETS["quick"])
+    for key in ("env", "vla", "vla_url", "vla_api_key", "vla_timeout_s", "vla_connections", "libero"):
+        del old[key]
+    (tmp_path / "config.json").write_text(json.dumps(old))
+    cfg = load_snapshot(tmp_path / "config.json")
+    assert (cfg.env, cfg.vla) == ("tabletop", "builtin")
+    assert cfg.exp == PRESETS["quick"].exp
+    run = RunDir(cfg)
+    assert run.instruction("cube_sort") == get_task("cube_sort").instruction
+    assert type(run.env_factory(2)()).__name__ == "TabletopEnv"
+
+
+def test_a_libero_snapshot_round_trips_without_importing_the_simulator(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    cfg = replace(PRESETS["libero-ood"], libero=LiberoEnvOptions(max_steps=40, wait_steps=2))
+    write_json(tmp_path / "config.json", cfg)
+    assert load_snapshot(tmp_path / "config.json") == cfg
+    code = (
+        "import sys; from vlasteer.phases.presets import load_snapshot; from vlasteer.phases.rundir import RunDir; "
+        f"r = RunDir(load_snapshot({str(tmp_path / 'config.json')!r})); r.env_factory(); r.vla_factory(); "
+        "r.instruction('task0', 'sood1'); "
+        "print(sorted(m for m in ('mujoco', 'robosuite', 'libero') if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
 
 
 def test_stage_seed_blocks_never_overlap_each_other_or_the_vla_training_seeds() -> None:

@@ -1,24 +1,28 @@
-"""``vlasteer evaluate --run DIR``: every method on identical seeds, written as experiments E1, E2, E4, E7, E8.
+"""``vlasteer evaluate --run DIR``: every method on identical seeds, written as experiments E1-E8.
 
     vlasteer evaluate --run runs/x
     vlasteer evaluate --run runs/x --evaluate.rollouts 50 --evaluate.methods vla sft rft cp
 
 Methods (``evaluate.methods``): ``vla`` (task instruction), ``base`` (the untuned LFP zero-shot, closed
 loop), ``sft`` (π^SFT closed loop), ``rft`` (π^RFT gated at ψ ≥ 0), ``cp`` (π^RFT gated at the calibrated
-q̂), ``nr`` (π^RFT, never refuses) and ``vla_sft`` (not built yet for the built-in VLA: it is skipped and
-the experiment notes say so). Every method runs the same episode specs (seed S + i per combination), so
-the comparison is paired. Combinations: ``evaluate.conditions`` × ``evaluate.perturbations`` × training
-tasks, plus Compose tasks in ``evaluate.compose_condition`` (E2). ID and OOD are relative to the LFP's
-training scene (``exp.condition``), as in the paper.
+q̂), ``nr`` (π^RFT, never refuses) and ``vla_sft`` (the built-in VLA fine-tuned on D_RFT; a backend that
+cannot build it skips it and the experiment notes say so). Every method runs the same episode specs
+(seed S + i per combination), so the comparison is paired. Combinations: ``evaluate.conditions`` ×
+``evaluate.perturbations`` × training tasks, plus Compose tasks in ``evaluate.compose_condition`` (E2).
+ID and OOD are relative to the LFP's training scene (``exp.condition``), as in the paper.
 
 Written to ``RUN/metrics/`` (``vlasteer.results.Experiment``; the series keys are in docs/pipeline.md):
-E1 success by condition, perturbation and task; E2 Compose; E4 refusal (NR/RFT/CP success, confusion
-matrices, the α sweep over random calibration/test splits, success against FPR); E7 mean length of
-successful episodes; E8 search efficiency (this run's search plus the synthetic benchmark if present).
+E1 success by condition, perturbation and task; E2 Compose; E3 data scaling (``phases/scaling.py``, when
+``evaluate.scaling_sizes`` is set); E4 refusal (NR/RFT/CP success, confusion matrices, the α sweep over
+random calibration/test splits, success against FPR); E5 the search ablation (``evaluate.ablation``); E6
+latency of the VLA alone and steered by the run's π^RFT, sync and async (``vlasteer.latency``,
+``evaluate.latency``); E7 mean length of successful episodes; E8 search efficiency (this run's search plus
+the synthetic benchmark if present). E1, E2, E4 and E7 are written first, so a later failure keeps them.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 import math
@@ -33,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from vlasteer.environment import EpisodeSpec
+from vlasteer.errors import ConfigError
 from vlasteer.phases.fit_head import psi
 from vlasteer.phases.rundir import RunDir
 from vlasteer.phases.rundir import header
@@ -55,6 +60,21 @@ LABELS = {
 }
 NOT_BUILT: dict[str, str] = {}
 """Methods listed in a config that this backend cannot build yet (skipped, with the reason in E1's notes)."""
+
+VLA_SFT_OPENPI = (
+    "VLA-SFT skipped: vla is 'openpi', and only the built-in VLA is fine-tuned in-process. For pi0.5, export "
+    "the successful l* rollouts of D_RFT with `vlasteer export-lerobot --store RUN/store --out RUN/lerobot` "
+    "(docs/rollouts.md, LeRobot export), fine-tune with openpi's scripts/train.py on that dataset, serve the "
+    "result and evaluate it with --evaluate.methods vla --vla-url (docs/libero.md)."
+)
+
+
+def not_built(run: RunDir) -> dict[str, str]:
+    """``NOT_BUILT`` plus the methods this run's VLA cannot build (vla_sft with an openpi VLA)."""
+    out = dict(NOT_BUILT)
+    if run.config.vla == "openpi":
+        out.setdefault("vla_sft", VLA_SFT_OPENPI)
+    return out
 
 
 def source_factory(run: RunDir, method: str):
@@ -97,10 +117,9 @@ def rollouts(run: RunDir) -> dict[tuple[str, str, str, str], list[Any]]:
     c, e = run.config, run.config.evaluate
     first = stage_seed("evaluate", c.seed)
     main, compose = _combos(run)
-    plan = [(m, combo, e.rollouts) for m in e.methods if m not in NOT_BUILT for combo in main]
-    plan += [
-        (m, combo, e.compose_rollouts) for m in e.compose_methods if m not in NOT_BUILT for combo in compose
-    ]
+    skip = not_built(run)
+    plan = [(m, combo, e.rollouts) for m in e.methods if m not in skip for combo in main]
+    plan += [(m, combo, e.compose_rollouts) for m in e.compose_methods if m not in skip for combo in compose]
     rollout = RolloutConfig(progress=False, rng_seed=c.seed)
     # Same seeds across methods, so a framed VLA episode and a framed CP episode of one spec make a
     # side-by-side clip in the report; only the nominal instruction is framed, to keep the store small.
@@ -195,7 +214,8 @@ def experiment_e1(run: RunDir, res: dict, methods: list[str]) -> Experiment:
         f"{e.rollouts} rollouts per (method, condition, perturbation, task) on identical seeds; success ± binomial s.e.",
         f"ID/OOD relative to the LFP's training scene ({run.config.exp.condition!r}); 'nominal' is the VLA's own scene.",
     ]
-    notes += [NOT_BUILT[m] for m in run.config.evaluate.methods if m in NOT_BUILT]
+    skip = not_built(run)
+    notes += [skip[m] for m in run.config.evaluate.methods if m in skip]
     if "vla_sft" in methods:
         notes.append(
             "VLA-SFT: the built-in VLA fine-tuned by flow-matching behaviour cloning on the successful ℓ* rollouts "
@@ -222,7 +242,7 @@ def experiment_e1(run: RunDir, res: dict, methods: list[str]) -> Experiment:
 
 def experiment_e2(run: RunDir, res: dict) -> Experiment:
     e = run.config.evaluate
-    methods = [m for m in e.compose_methods if m not in NOT_BUILT]
+    methods = [m for m in e.compose_methods if m not in not_built(run)]
     rows = tuple(
         (t, *[_cell(res.get((m, e.compose_condition, "nominal", t), [])) for m in methods])
         for t in e.compose_tasks
@@ -464,6 +484,18 @@ VARIANTS = {"open_loop": "static", "phrase": "phrase", "trajectory": "trajectory
 """E5 row -> search mode: a static rewrite held open-loop, phrase-level and trajectory-level sequences."""
 
 
+def ablation_tasks(run: RunDir) -> list[str]:
+    """E5's tasks: ``evaluate.ablation_tasks``, or every training task when it is empty."""
+    chosen = run.config.evaluate.ablation_tasks or run.config.exp.tasks
+    extra = [t for t in chosen if t not in run.config.exp.tasks]
+    if extra:
+        raise ConfigError(
+            f"evaluate.ablation_tasks names {extra}, which are not training tasks (exp.tasks = "
+            f"{list(run.config.exp.tasks)}); E5 searches only training tasks"
+        )
+    return list(chosen)
+
+
 def experiment_e5(run: RunDir) -> Experiment:
     """The search ablation: search in each mode, then replay each mode's ℓ* on fresh seeds against the VLA."""
     from vlasteer.executor import Job
@@ -477,16 +509,23 @@ def experiment_e5(run: RunDir) -> Experiment:
     from vlasteer.rollout import RolloutConfig
 
     c, e = run.config, run.config.evaluate
+    tasks = ablation_tasks(run)
     best: dict[str, dict[tuple[str, str], list[str]]] = {}
     for name, mode in VARIANTS.items():
         other = variant(run, mode)
+        if mode != c.search.mode:  # the ablation searches cover only E5's tasks
+            other = RunDir(dataclasses.replace(other.config, exp=dataclasses.replace(c.exp, tasks=tasks)))
+            other.__dict__["store"] = run.store
         path = results_path(other)
-        summary = json.loads(path.read_text()) if path.is_file() else run_search(other)
+        summary = json.loads(path.read_text()) if path.is_file() else None
+        found = {(s["task"], s["context"]) for s in summary["searches"]} if summary else set()
+        if not {(t, ctx) for t in tasks for ctx in c.search.contexts} <= found:
+            summary = run_search(other)  # resumes each (task, context) from its saved search state
         best[name] = {(s["task"], s["context"]): s["best_sequence"] for s in summary["searches"]}
     first = stage_seed("evaluate", c.seed) + 20_000
     rollout = RolloutConfig(progress=False, rng_seed=c.seed)
     plan = []
-    for task in c.exp.tasks:
+    for task in tasks:
         for context in c.search.contexts:
             cond, pert = parse_context(context)
             specs = tuple(EpisodeSpec(task, cond, first + i, pert) for i in range(e.ablation_rollouts))
@@ -515,9 +554,7 @@ def experiment_e5(run: RunDir) -> Experiment:
     pooled = {n: _cell([r for (m, _, _), rs in by.items() if m == n for r in rs]) for n in names}
     rows = tuple((label[n], pooled[n]) for n in names)
     per_task = tuple(
-        (f"{t} @ {ctx}", *[_cell(by[(n, t, ctx)]) for n in names])
-        for t in c.exp.tasks
-        for ctx in c.search.contexts
+        (f"{t} @ {ctx}", *[_cell(by[(n, t, ctx)]) for n in names]) for t in tasks for ctx in c.search.contexts
     )
     return Experiment(
         "E5",
@@ -530,10 +567,162 @@ def experiment_e5(run: RunDir) -> Experiment:
         notes=(
             f"Each variant is searched with the same allocation ({c.search.arm.method}) over {c.search.candidates} "
             "rewrites; its ℓ* is then replayed open-loop by replan step on "
-            f"{e.ablation_rollouts} fresh seeds per (task, context), the same seeds for every variant.",
+            f"{e.ablation_rollouts} fresh seeds per (task, context), the same seeds for every variant; tasks: "
+            f"{', '.join(tasks)}"
+            + ("" if tuple(tasks) == tuple(c.exp.tasks) else " (evaluate.ablation_tasks)")
+            + ".",
             "The paper's ablation distils each variant into the LFP and runs it closed-loop; here the selected "
             "sequences are compared directly, which isolates the search space but not the distillation.",
         ),
+    )
+
+
+E6_CONFIGS = {"vla_only": "VLA only", "sync": "steered sync", "async": "steered async"}
+
+
+def experiment_e6(run: RunDir) -> Experiment:
+    """Latency per replan step and success: the VLA alone, and steered by the run's π^RFT (sync, async)."""
+    from vlasteer.envs.tabletop import CONTROL_HZ
+    from vlasteer.language_sources import TaskInstruction
+    from vlasteer.latency import measure
+    from vlasteer.phases import factories
+    from vlasteer.rollout import run_episodes
+    from vlasteer.steer import SteerConfig
+    from vlasteer.steer import make_gate
+
+    c, e = run.config, run.config.evaluate
+    tasks = c.exp.tasks
+    first = stage_seed("evaluate", c.seed) + 40_000
+
+    def specs_for(rep: int) -> list[EpisodeSpec]:
+        return [
+            EpisodeSpec(
+                tasks[i % len(tasks)], c.exp.condition, first + 1000 * rep + i, e.latency_perturbation
+            )
+            for i in range(e.latency_episodes)
+        ]
+
+    env = run.env_factory(min(c.batch_size, e.latency_episodes))()
+    vla = run.vla_factory()()
+    policy = factories.lfp(str(require(run.checkpoint("rft"), "rft")), c.device)
+    # NR with the run's head: ψ is computed at o_0 (its cost is in the first step) and every episode steers
+    gate = make_gate(
+        SteerConfig(variant="NR"), policy, factories.head(str(require(run.head_path, "fit-head")))
+    )
+    # warm-up: the first torch calls are slow and would bias whichever arm ran first
+    warm = specs_for(99)[: env.num_envs]
+    run_episodes(env, vla, TaskInstruction(), warm, rng_seed=c.seed, max_steps=10, progress=False)
+    policy.generate(env.observe(), [s.task for s in warm])
+    period = vla.metadata.replan_steps / CONTROL_HZ
+    t0 = time.perf_counter()
+    rows = measure(
+        env,
+        vla,
+        [("vla_only", None), ("sync", "rft"), ("async", "rft")],
+        specs_for,
+        regimes=e.latency_regimes,
+        repeats=1,
+        period_s=period,
+        seed=c.seed,
+        lfp={"rft": policy},
+        gate=gate,
+        max_steps=e.latency_max_steps,
+        progress=c.progress,
+    )
+    seconds = time.perf_counter() - t0
+
+    def ms(value: float) -> float | None:
+        return float(value) if math.isfinite(value) else None
+
+    series = []
+    for r in rows:
+        steered = r["arm"] != "vla_only"
+        series.append(
+            {
+                "config": E6_CONFIGS[r["arm"]],
+                "mode": r["regime"],
+                "regime": r["regime"],
+                "vla_ms": ms(r["vla_ms"]),
+                "lfp_ms": ms(r["lfp_ms_critical_path"]) if steered else None,
+                "lfp_ms_off_path": ms(r.get("lfp_ms_off_path", math.nan)),
+                "staleness_replans": ms(r.get("staleness_replans", math.nan)),
+                "env_ms": ms(r["env_ms"]),
+                "robot_clock_wait_ms": ms(r["robot_clock_wait_ms"]),
+                "total_ms": ms(r["total_ms"]),
+                "replan_hz": ms(r["replan_hz"]),
+                "hz_vs_vla_only": ms(r["hz_vs_vla_only"]),
+                "replan_rounds": int(r["replan_rounds"]),
+                "successes": round(r["success"] * r["episodes"]) if r["episodes"] else 0,
+                "n": int(r["episodes"]),
+                "errors": int(r["errors"]),
+            }
+        )
+
+    def opt(value: float | None, se: float = 0.0) -> Cell | str:
+        return "—" if value is None else Cell(value, se, 0)
+
+    tables = []
+    for regime in e.latency_regimes:
+        tables.append(
+            Table(
+                f"Per replan step, {regime} regime"
+                + (f" (each replan round ≥ {period * 1e3:.0f} ms)" if regime == "paced" else ""),
+                (
+                    "config",
+                    "VLA ms",
+                    "LFP ms (critical path)",
+                    "total ms",
+                    "replan Hz",
+                    "LFP ms (off path)",
+                    "staleness",
+                ),
+                tuple(
+                    (
+                        r["config"],
+                        opt(r["vla_ms"]),
+                        opt(r["lfp_ms"]),
+                        opt(r["total_ms"]),
+                        opt(r["replan_hz"]),
+                        opt(r["lfp_ms_off_path"]),
+                        opt(r["staleness_replans"]),
+                    )
+                    for r in series
+                    if r["regime"] == regime
+                ),
+                percent=False,
+            )
+        )
+        tables.append(
+            Table(
+                f"Success, {regime} regime",
+                ("config", "success"),
+                tuple(
+                    (r["config"], Cell.success_rate(r["successes"], r["n"]))
+                    for r in series
+                    if r["regime"] == regime
+                ),
+            )
+        )
+    capped = f", each capped at {e.latency_max_steps} control steps" if e.latency_max_steps else ""
+    notes = [
+        f"{e.latency_episodes} episodes per (config, regime){capped}, training tasks in turn, scene "
+        f"{c.exp.condition!r} (the LFP's training scene), instruction {e.latency_perturbation!r}; one batch of "
+        f"{env.num_envs} environments, so one replan round is one batched VLA (and LFP) call.",
+        "Steered configs run the run's π^RFT with its improvement head as an NR gate (ψ computed at o_0, every "
+        "episode steers), so the LFP is on every replan step: sync waits for ℓ_t, async (vlasteer.steer.AsyncLFP) "
+        "never waits (its generate time is 'off path'; staleness = replan steps between the observation an ℓ "
+        "was computed from and its use).",
+        "total ms = wall time per replan round, everything included (VLA, LFP on the path, environment, clock "
+        "waits); replan Hz = rounds per second. paced: every round takes at least h / CONTROL_HZ, as on a robot.",
+        f"Measured on this run's machine ({c.device} LFP, built-in VLA) in {seconds:.0f} s; timings are from one "
+        "run each (no repeats), so load from other processes shows up in them.",
+    ]
+    return Experiment(
+        "E6",
+        "Inference latency per replan step: VLA only, steered synchronous and asynchronous",
+        tables=tuple(tables),
+        series={"latency": series, "paced_period_ms": period * 1e3},
+        notes=tuple(notes),
     )
 
 
@@ -601,7 +790,7 @@ def run_evaluate(run: RunDir) -> dict[str, str]:
     t0 = time.perf_counter()
     e = run.config.evaluate
     main, compose = _combos(run)
-    methods = [m for m in e.methods if m not in NOT_BUILT]
+    methods = [m for m in e.methods if m not in not_built(run)]
     total = len(methods) * len(main) * e.rollouts + len(e.compose_methods) * len(compose) * e.compose_rollouts
     header(
         8,
@@ -609,6 +798,16 @@ def run_evaluate(run: RunDir) -> dict[str, str]:
         f"{len(methods)} methods x {len(main)} combinations x {e.rollouts} + Compose",
         rollouts=total,
     )
+    from vlasteer.phases.scaling import check_sizes
+    from vlasteer.phases.scaling import experiment_e3
+
+    check_sizes(run)  # before any rollout: a size D_RFT cannot supply is a config error
+    if e.ablation:
+        ablation_tasks(run)
+    if e.latency:
+        from vlasteer.errors import check_name
+
+        check_name("evaluate.latency_perturbation", e.latency_perturbation, run.benchmark.perturbations)
     res = rollouts(run)
     written = {}
     train = {k: v for k, v in res.items() if k[3] in run.config.exp.tasks and k[1:] in set(main)}
@@ -616,19 +815,34 @@ def run_evaluate(run: RunDir) -> dict[str, str]:
     e4 = experiment_e4(run, train)
     if e4 is not None:
         exps.append(e4)
-    if e.ablation:
-        exps.append(experiment_e5(run))
-    exps.append(experiment_e8(run))
-    for x in exps:
+    for x in exps:  # written as they finish, so a later experiment's failure keeps these
         written[x.id] = str(x.save(run.root))
-    run.mark_finished("evaluate", time.perf_counter() - t0, experiments=sorted(written))
+    later = []
+    if e.scaling_sizes:
+        later.append(experiment_e3)
+    if e.ablation:
+        later.append(experiment_e5)
+    if e.latency:
+        later.append(experiment_e6)
+    later.append(experiment_e8)
+    seconds = {"E1,E2,E4,E7": round(time.perf_counter() - t0, 1)}
+    for make in later:
+        t1 = time.perf_counter()
+        x = make(run)
+        written[x.id] = str(x.save(run.root))
+        seconds[x.id] = round(time.perf_counter() - t1, 1)
+    run.mark_finished(
+        "evaluate", time.perf_counter() - t0, experiments=sorted(written), experiment_seconds=seconds
+    )
     print(f"evaluate: wrote {', '.join(sorted(written))} to {run.path('metrics')}", file=sys.stderr)
     return written
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     cfg = stage_config(
-        argv, "vlasteer evaluate", "Evaluate every method on identical seeds; write E1, E2, E4, E7, E8."
+        argv,
+        "vlasteer evaluate",
+        "Evaluate every method on identical seeds; write E1-E4, E6-E8 (and E5 with --evaluate.ablation).",
     )
     run_evaluate(open_run(cfg))
     return 0

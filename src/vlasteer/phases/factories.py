@@ -34,6 +34,30 @@ def builtin_vla(path: str | None = None):
     return _cached(("vla", str(path)), lambda: load_builtin_vla(path))
 
 
+def openpi_vla(env: str, url: str, api_key: str = "", timeout_s: float = 30.0, connections: int = 4):
+    """An openpi client of the policy server at ``url``, with the observation adapter of benchmark ``env``.
+
+    One client per process and server: its connection pool is shared by every job of the worker.
+    """
+    from vlasteer.phases.benchmarks import get_benchmark
+    from vlasteer.vlas.openpi import OpenPIClientConfig
+    from vlasteer.vlas.openpi import OpenPIVLA
+
+    bench = get_benchmark(env)
+
+    def build():
+        config = OpenPIClientConfig(
+            url=url,
+            adapter=bench.openpi_adapter,
+            api_key=api_key or None,
+            request_timeout_s=timeout_s,
+            num_connections=connections,
+        )
+        return OpenPIVLA(config, adapter=bench.make_openpi_adapter())
+
+    return _cached(("openpi", env, url, api_key, str(timeout_s), str(connections)), build)
+
+
 def lfp(path: str, device: str = "cpu"):
     """A saved LFP, loaded once per process."""
     from vlasteer.language_policy import load
@@ -88,8 +112,13 @@ def steered(lfp_path: str, head_path: str, threshold: float | str, device: str =
 
 
 def initial_observations(env_factory, specs: Sequence[Any], batch: int = 64) -> dict[str, np.ndarray]:
-    """o_0 of each spec, rendered by resetting the env (initial states are a function of the spec alone)."""
-    env = env_factory()
+    """o_0 of each spec, rendered by resetting the env (initial states are a function of the spec alone).
+
+    The env is built once per process and factory (a LIBERO simulator takes seconds to build).
+    """
+    import pickle
+
+    env = _cached(("env", pickle.dumps(env_factory).hex()), env_factory)
     width = env.num_envs
     parts: list[dict[str, np.ndarray]] = []
     specs = list(specs)

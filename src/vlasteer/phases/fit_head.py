@@ -29,10 +29,9 @@ from vlasteer.phases.rundir import require
 from vlasteer.phases.rundir import stage_config
 
 
-def instruction(spec: EpisodeSpec) -> str:
-    from vlasteer.envs.tabletop.tasks import get_task
-
-    return get_task(spec.task).instruction_for(spec.perturbation)
+def instruction(run: RunDir, spec: EpisodeSpec) -> str:
+    """The (perturbed) instruction of ``spec`` in the run's benchmark."""
+    return run.instruction(spec.task, spec.perturbation)
 
 
 def rft_features(run: RunDir, specs: Sequence[EpisodeSpec]) -> np.ndarray:
@@ -42,7 +41,7 @@ def rft_features(run: RunDir, specs: Sequence[EpisodeSpec]) -> np.ndarray:
 
     policy = lfp(str(require(run.checkpoint("rft"), "rft")), run.config.device)
     obs = initial_observations(run.env_factory(), specs)
-    return np.asarray(policy.features(obs, [instruction(s) for s in specs]), dtype=np.float32)
+    return np.asarray(policy.features(obs, [instruction(run, s) for s in specs]), dtype=np.float32)
 
 
 def psi(run: RunDir, specs: Sequence[EpisodeSpec]) -> np.ndarray:

@@ -134,9 +134,11 @@ def narrate(run: RunDir) -> dict:
     result = make_narrator(run).narrate(episodes, progress=run.config.progress)
     ids = {e.episode_id: i for i, e in enumerate(episodes)}
     rows = []
+    cap = run.config.narrate.max_segment_frames
     for n in result.narrations:
         agent, wrist = images[n.episode_id]
-        for t, label in enumerate(n.labels):
+        for t in segment_frames(n.labels, cap):
+            label = n.labels[t]
             rows.append(
                 {
                     "agent_image": agent[t],
@@ -167,6 +169,28 @@ def narrate(run: RunDir) -> dict:
         file=sys.stderr,
     )
     return info
+
+
+def segment_frames(labels: Sequence[str], cap: int) -> list[int]:
+    """Frame indices kept from one narrated video: every frame of a run of one label when it is at most
+    ``cap`` long, else ``cap`` evenly spaced ones (first and last included); ``cap = 0`` keeps every frame.
+
+    A base VLA that fails mostly stalls in one subtask, so its videos are long runs of one label (in the
+    demo's viewpoint D_exp, 619 of 808 CubeSort frames say "pick up the green cube"); an LFP trained on all
+    of them learns to repeat that label. Capping each run keeps every label change and the frames around it.
+    """
+    keep: list[int] = []
+    start = 0
+    for end in range(1, len(labels) + 1):
+        if end < len(labels) and labels[end] == labels[start]:
+            continue
+        length = end - start
+        if cap and length > cap:
+            keep.extend(start + round(float(x)) for x in np.linspace(0, length - 1, cap))
+        else:
+            keep.extend(range(start, end))
+        start = end
+    return keep
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -4,8 +4,13 @@
     vlasteer pipeline --run runs/demo --preset demo       # what `vlasteer demo` runs
     vlasteer pipeline --run runs/paper --preset paper --executor ray
     vlasteer pipeline --run runs/quick --stop-after sft   # stop there; rerun without it to go on
+    vlasteer pipeline --run runs/libero --config libero-ood --vla-url ws://gpu:8000 --sft.model /ckpt/qwen3-vl \
+        --narrate.endpoint http://gpu:8001/v1 --search.endpoint http://gpu:8002/v1 --executor ray
 
 Stages: D_exp rollouts → narrate → sft → search → rft → fit-head → calibrate → evaluate → report.
+With ``env=libero`` or ``vla=openpi`` a preflight runs first (``envs/libero/preflight.py``: the simulator
+renders, the VLA server answers with fitting actions, the LFP checkpoint and the chat endpoints exist) and
+stops the run with its report, before any rollout; the report is kept in ``RUN/preflight.json``.
 A stage recorded in ``RUN/stages.json`` is not run again; a stage killed half-way is rerun and finds its
 finished rollouts in the store and its training checkpoints on disk. The config snapshot is
 ``RUN/config.json``; rerunning with other sizes updates it but never redoes a finished stage.
@@ -17,6 +22,7 @@ import importlib
 import sys
 import time
 from collections.abc import Sequence
+from pathlib import Path
 
 from vlasteer.phases.presets import STAGES
 from vlasteer.phases.rundir import RunDir
@@ -83,6 +89,68 @@ def run_report(run: RunDir) -> str:
     return str(run.path("report"))
 
 
+def preflight_config(cfg):
+    """The ``LiberoPreflightConfig`` of a run that needs outside services (None for a built-in tabletop run)."""
+    from vlasteer.envs.libero.preflight import LiberoPreflightConfig
+
+    if cfg.env != "libero" and cfg.vla != "openpi":
+        return None
+    checkpoint = ""
+    if cfg.sft.backend == "qwen3vl" and (cfg.env == "libero" or Path(cfg.sft.model).expanduser().exists()):
+        checkpoint = cfg.sft.model  # a hub id on the tabletop is fetched by transformers, not checked here
+    return LiberoPreflightConfig(
+        vla_url=cfg.vla_url if cfg.vla == "openpi" else "",
+        api_key=cfg.vla_api_key,
+        lfp_checkpoint=checkpoint,
+        narrator_url=cfg.narrate.endpoint if cfg.narrate.narrator == "vlm" else "",
+        perturber_url=cfg.search.endpoint if cfg.search.perturber == "llm" else "",
+        timeout_s=cfg.vla_timeout_s,
+        check_simulator=cfg.env == "libero",
+        adapter=cfg.env,
+    )
+
+
+PREFLIGHT_FLAGS = {
+    "vla_url": "--vla-url",
+    "lfp_checkpoint": "--sft.model",
+    "narrator_url": "--narrate.endpoint",
+    "perturber_url": "--search.endpoint",
+}
+"""The pipeline flag behind each preflight field, so a failure says which flag to fix."""
+
+
+def _flag_of(failure: str) -> str:
+    field = failure.split(":", 1)[0]
+    return f" [pipeline flag {PREFLIGHT_FLAGS[field]}]" if field in PREFLIGHT_FLAGS else ""
+
+
+def run_preflight(run: RunDir):
+    """Check the run's outside services before stage 1; raise ``VlasteerError`` listing every failure.
+
+    Returns the ``PreflightReport`` (None when the run needs none: a built-in tabletop run). The report,
+    passed or failed, is written to ``RUN/preflight.json``.
+    """
+    from vlasteer.config import write_json
+    from vlasteer.envs.libero.preflight import run_checks
+    from vlasteer.errors import VlasteerError
+
+    config = preflight_config(run.config)
+    if config is None:
+        return None
+    t0 = time.perf_counter()
+    report = run_checks(config)
+    write_json(run.path("preflight.json"), report)
+    if report.failures:
+        lines = "\n".join(f"  - {failure}{_flag_of(failure)}" for failure in report.failures)
+        raise VlasteerError(
+            f"preflight: the run is not ready ({len(report.failures)} problems; nothing was rolled out):\n{lines}"
+        )
+    for line in report.passed:
+        print(f"preflight: ok  {line}", file=sys.stderr)
+    print(f"preflight: ready ({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
+    return report
+
+
 def _stage_functions():
     from vlasteer.phases.calibrate import run_calibrate
     from vlasteer.phases.evaluate import run_evaluate
@@ -113,6 +181,8 @@ def run_pipeline(run: RunDir) -> dict[str, float]:
     functions = _stage_functions()
     took: dict[str, float] = {}
     done = run.stages()
+    if any(stage not in done for stage in STAGES[:-1]):  # the report needs no outside service
+        run_preflight(run)  # before any rollout: a dead server fails in seconds, not hours in
     for i, stage in enumerate(STAGES, start=1):
         if stage in done:
             print(

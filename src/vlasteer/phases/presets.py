@@ -6,6 +6,12 @@ Presets (``--preset NAME``):
 - ``demo``: the ``vlasteer demo`` sizes, every training task, about 20 minutes on 2 CPU cores;
 - ``paper``: the paper's sizes (K = 50, N = 16, M = 25 / G = 8 / +75, K' = 50, N_cal = 20, 50 evaluation
   rollouts per combination). Hours on a CPU; use ``--executor ray`` on a cluster.
+- ``libero-ood`` (also ``--config libero-ood``): the same sizes on LIBERO-OOD with pi0.5 behind an openpi
+  server, the Qwen3-VL LFP, a VLM narrator and an LLM perturber; ``--vla-url``, ``--sft.model``,
+  ``--narrate.endpoint`` and ``--search.endpoint`` have no defaults (docs/libero.md).
+
+``env`` picks the benchmark (``phases/benchmarks.py``); task, condition and perturbation names are checked
+against it in ``PipelineConfig.__post_init__``.
 
 Every stage command reads the snapshot ``RUN/config.json`` when it exists, so ``vlasteer search --run DIR``
 uses the sizes the run was started with; flags override single fields (``--search.arm.method lucb``).
@@ -28,31 +34,33 @@ from vlasteer.best_arm import BestArmConfig
 from vlasteer.envs.tabletop.conditions import CONDITIONS
 from vlasteer.envs.tabletop.tasks import COMPOSE_TASKS
 from vlasteer.envs.tabletop.tasks import PERTURBATIONS
-from vlasteer.envs.tabletop.tasks import TASKS
 from vlasteer.envs.tabletop.tasks import TRAIN_TASKS
 from vlasteer.errors import ConfigError
+from vlasteer.errors import UnknownNameError
 from vlasteer.errors import check_name
 from vlasteer.improvement_head import ImprovementHeadConfig
 from vlasteer.language_policy import TrainConfig
 from vlasteer.language_policy import train_preset
+from vlasteer.phases.benchmarks import BENCHMARKS
+from vlasteer.phases.benchmarks import LiberoEnvOptions
+from vlasteer.phases.benchmarks import get_benchmark
 
 METHODS = ("vla", "vla_sft", "base", "sft", "rft", "cp", "nr")
 """Evaluated methods: π^VLA, π^VLA-SFT, π^Base (untuned LFP), π^SFT, π^RFT (ψ ≥ 0), π^CP (ψ ≥ q̂), π^NR."""
 
 
-def _check_tasks(name: str, tasks: tuple[str, ...]) -> None:
-    for t in tasks:
-        check_name(f"task in {name}", t, TASKS)
-
-
-def _check_conditions(name: str, conditions: tuple[str, ...]) -> None:
-    for c in conditions:
-        check_name(f"condition in {name}", c, CONDITIONS)
-
-
-def _check_perturbations(name: str, perturbations: tuple[str, ...]) -> None:
-    for p in perturbations:
-        check_name(f"perturbation in {name}", p, PERTURBATIONS)
+def _check_names(kind: str, names: tuple[str, ...], valid: tuple[str, ...], env: str) -> None:
+    """Every one of ``names`` is one of ``valid`` (the benchmark's), else a did-you-mean error naming ``env``."""
+    for n in names:
+        try:
+            check_name(kind, n, valid)
+        except UnknownNameError as err:
+            hint = (
+                ""
+                if env == "tabletop"
+                else f" (env is {env!r}: `--config libero-ood` sets every name for it)"
+            )
+            raise UnknownNameError(f"{err}{hint}") from None
 
 
 def _positive(obj: Any, *names: str) -> None:
@@ -73,8 +81,6 @@ class ExpConfig:
     """K: base-VLA rollouts per task (the paper narrates K = 50 videos per task)."""
 
     def __post_init__(self) -> None:
-        _check_tasks("exp.tasks", self.tasks)
-        check_name("exp.condition", self.condition, CONDITIONS)
         _positive(self, "rollouts")
         if not self.tasks:
             raise ConfigError("exp.tasks is empty; name at least one training task")
@@ -90,11 +96,14 @@ class NarrateConfig:
     """vlm only: the endpoint root, e.g. http://127.0.0.1:8000/v1."""
     model: str = "default"
     """vlm only: the model name the server expects."""
+    max_segment_frames: int = 8
+    """Frames kept per run of one label in a video (evenly spaced; 0 keeps all): a stalled base VLA's long runs
+    of one subtask would otherwise teach the LFP to repeat it (docs/lfp.md)."""
 
     def __post_init__(self) -> None:
-        if self.narrator == "vlm" and not self.endpoint:
+        if self.max_segment_frames < 0:
             raise ConfigError(
-                "narrate.narrator is 'vlm' but narrate.endpoint is empty; pass --narrate.endpoint URL"
+                f"narrate.max_segment_frames must be >= 0 (0 keeps every frame), got {self.max_segment_frames}"
             )
 
 
@@ -118,6 +127,9 @@ class SearchConfig:
     """Contexts searched, as CONDITION/PERTURBATION (the paper searches in the LFP's training scene)."""
     candidates: int = 16
     """N: perturbations of the seed sequence (the seed itself is one more candidate)."""
+    seed_rollouts: int = 8
+    """π^SFT closed-loop rollouts offered for the seed sequence; the first successful one gives ℓ̄ (1: the
+    paper's single rollout, whatever its outcome)."""
     mode: Literal["trajectory", "phrase", "static"] = "trajectory"
     """trajectory: one consistent rewrite of the whole sequence; phrase: each ℓ_t independently; static: rewrites
     of the task instruction held for the whole episode (phrase and static are the E5 ablations)."""
@@ -131,15 +143,11 @@ class SearchConfig:
     """Rollout allocation (successive halving M=25, G=8, +75 by default; --search.arm.method lucb)."""
 
     def __post_init__(self) -> None:
-        _positive(self, "candidates")
+        _positive(self, "candidates", "seed_rollouts")
         if not self.contexts:
             raise ConfigError("search.contexts is empty; give at least one CONDITION/PERTURBATION")
         for c in self.contexts:
-            parse_context(c)
-        if self.perturber == "llm" and not self.endpoint:
-            raise ConfigError(
-                "search.perturber is 'llm' but search.endpoint is empty; pass --search.endpoint URL"
-            )
+            parse_context(c)  # the form only; PipelineConfig checks the names against its benchmark
 
 
 @dataclass(frozen=True)
@@ -196,8 +204,6 @@ class CalibrateConfig:
     """pac only."""
 
     def __post_init__(self) -> None:
-        _check_conditions("calibrate.conditions", self.conditions)
-        _check_perturbations("calibrate.perturbations", self.perturbations)
         _positive(self, "rollouts")
         if not 0 < self.alpha < 1:
             raise ConfigError(f"calibrate.alpha must be in (0, 1), got {self.alpha}")
@@ -231,15 +237,56 @@ class EvaluateConfig:
     """E5: also search with static rewrites and phrase-level perturbations, and replay each variant's ℓ*."""
     ablation_rollouts: int = 50
     """E5: fresh-seed open-loop rollouts of each variant's ℓ* (and of the base VLA) per (task, context)."""
+    ablation_tasks: tuple[str, ...] = ()
+    """E5: the training tasks searched in the static and phrase modes (empty: every training task)."""
+    scaling_sizes: tuple[int, ...] = (10, 30, 50)
+    """E3: successful rollouts per (task, context) that π^RFT_s and π^VLA-SFT_s fine-tune on (each at most
+    rft.rollouts = K'; at K' the run's own π^RFT and π^VLA-SFT are reused). Empty: no E3."""
+    scaling_visual: str = "viewpoint_distractors"
+    """E3's visual setting: a held-out visual condition, nominal instruction."""
+    scaling_semantic: str = "sood3"
+    """E3's semantic setting: this paraphrase in the LFP's training scene (exp.condition)."""
+    scaling_rollouts: int = 50
+    """E3: closed-loop rollouts per (method, size, setting, training task)."""
+    latency: bool = True
+    """E6: time the VLA alone and steered by the run's π^RFT and head, synchronously and asynchronously."""
+    latency_episodes: int = 8
+    """E6: episodes per arm and regime (spread over the training tasks, nominal scene, latency_perturbation)."""
+    latency_perturbation: str = "sood2"
+    """E6: the instruction's paraphrase (leaves room for steering to help)."""
+    latency_regimes: tuple[str, ...] = ("free", "paced")
+    """E6: free (as fast as the CPU goes) and/or paced (each replan round takes at least h / CONTROL_HZ)."""
+    latency_max_steps: int | None = None
+    """E6: cap every timed episode at this many control steps (None: the task's own limit)."""
 
     def __post_init__(self) -> None:
         for m in self.methods + self.compose_methods:
             check_name("evaluate method", m, METHODS)
-        _check_conditions("evaluate.conditions", self.conditions)
-        _check_perturbations("evaluate.perturbations", self.perturbations)
-        _check_tasks("evaluate.compose_tasks", self.compose_tasks)
-        check_name("evaluate.compose_condition", self.compose_condition, CONDITIONS)
-        _positive(self, "rollouts", "compose_rollouts", "sweep_splits", "ablation_rollouts")
+        _positive(
+            self,
+            "rollouts",
+            "compose_rollouts",
+            "sweep_splits",
+            "ablation_rollouts",
+            "scaling_rollouts",
+            "latency_episodes",
+        )
+        if any(s < 1 for s in self.scaling_sizes) or list(self.scaling_sizes) != sorted(
+            set(self.scaling_sizes)
+        ):
+            raise ConfigError(
+                f"evaluate.scaling_sizes must be increasing positive counts, e.g. 10 30 50; got {self.scaling_sizes}"
+            )
+        for r in self.latency_regimes:
+            check_name("evaluate.latency_regimes", r, ("free", "paced"))
+        if self.latency and not self.latency_regimes:
+            raise ConfigError(
+                "evaluate.latency_regimes is empty; name free and/or paced, or pass --evaluate.no-latency"
+            )
+        if self.latency_max_steps is not None and self.latency_max_steps < 1:
+            raise ConfigError(
+                f"evaluate.latency_max_steps must be >= 1 or None, got {self.latency_max_steps}"
+            )
 
 
 STAGES = ("exp", "narrate", "sft", "search", "rft", "fit_head", "calibrate", "evaluate", "report")
@@ -262,6 +309,18 @@ class PipelineConfig:
     """process executor: worker processes."""
     ray_address: str = ""
     """ray executor: cluster address ('' starts a local Ray)."""
+    env: Literal["tabletop", "libero"] = "tabletop"
+    """The benchmark: the built-in tabletop, or LIBERO-10/LIBERO-OOD on MuJoCo (``--config libero-ood``)."""
+    vla: Literal["builtin", "openpi"] = "builtin"
+    """builtin: the shipped tabletop VLA in this process; openpi: any openpi policy server at vla_url (pi0.5)."""
+    vla_url: str = ""
+    """openpi only: the policy server, ws://host:port (openpi's serve_policy.py or ``vlasteer serve-vla``)."""
+    vla_api_key: str = ""
+    """openpi only: sent as ``Authorization: Api-Key <key>`` when set."""
+    vla_timeout_s: float = 30.0
+    """openpi only: seconds to wait for each action chunk (pi0.5 on a GPU answers in about 0.1 s)."""
+    vla_connections: int = 4
+    """openpi only: websockets per worker, i.e. requests of one batch in flight at once."""
     vla_checkpoint: Path | None = None
     """Built-in VLA checkpoint (None: the one shipped in the package)."""
     device: str = "cpu"
@@ -288,19 +347,99 @@ class PipelineConfig:
     """Held-out combinations, N_cal and α."""
     evaluate: EvaluateConfig = field(default_factory=EvaluateConfig)
     """Methods, combinations and rollouts of the evaluation."""
+    libero: LiberoEnvOptions = field(default_factory=LiberoEnvOptions)
+    """env=libero only: episode length, renders and work folder of the LIBERO simulators."""
 
     def __post_init__(self) -> None:
-        _positive(self, "batch_size", "workers")
+        _positive(self, "batch_size", "workers", "vla_connections")
         if self.stop_after:
             check_name("stop_after stage", self.stop_after, STAGES)
+        check_name("env", self.env, BENCHMARKS)
+        if not self.vla_timeout_s > 0:
+            raise ConfigError(f"vla_timeout_s must be positive seconds, got {self.vla_timeout_s}")
+        if self.vla == "openpi" and self.vla_url:
+            from vlasteer.vlas.openpi import protocol
+
+            try:
+                protocol.ws_url(self.vla_url)
+            except ConfigError as err:
+                raise ConfigError(f"vla_url: {err}") from None
+        if self.env == "libero" and self.vla == "builtin":
+            raise ConfigError(
+                "env is 'libero' but vla is 'builtin': the built-in VLA drives only the tabletop. Pass --vla openpi "
+                "--vla-url ws://HOST:PORT (pi0.5-LIBERO behind openpi's serve_policy.py), or use --config libero-ood"
+            )
+        if self.env == "libero" and self.narrate.narrator == "oracle":
+            raise ConfigError(
+                "narrate.narrator is 'oracle' but env is 'libero': the oracle reads the simulator's ground-truth "
+                "subtasks, which LIBERO does not provide. Pass --narrate.narrator vlm --narrate.endpoint URL"
+            )
+        self._check_benchmark_names()
+
+    def _check_benchmark_names(self) -> None:
+        bench = get_benchmark(self.env)
+        env = self.env
+        _check_names("task in exp.tasks", self.exp.tasks, bench.tasks, env)
+        _check_names("exp.condition", (self.exp.condition,), bench.conditions, env)
+        for context in self.search.contexts:
+            parse_context(context, env)
+        _check_names("condition in calibrate.conditions", self.calibrate.conditions, bench.conditions, env)
+        _check_names(
+            "perturbation in calibrate.perturbations", self.calibrate.perturbations, bench.perturbations, env
+        )
+        e = self.evaluate
+        _check_names("condition in evaluate.conditions", e.conditions, bench.conditions, env)
+        _check_names("perturbation in evaluate.perturbations", e.perturbations, bench.perturbations, env)
+        _check_names("task in evaluate.compose_tasks", e.compose_tasks, bench.tasks, env)
+        _check_names("evaluate.compose_condition", (e.compose_condition,), bench.conditions, env)
+        # the E3/E5/E6 names are only checked when the experiment is on (the libero preset leaves E3/E6 off)
+        if e.scaling_sizes:
+            _check_names("evaluate.scaling_visual", (e.scaling_visual,), bench.conditions, env)
+            _check_names("evaluate.scaling_semantic", (e.scaling_semantic,), bench.perturbations, env)
+        if e.latency:
+            _check_names("evaluate.latency_perturbation", (e.latency_perturbation,), bench.perturbations, env)
+        if e.ablation:
+            _check_names("task in evaluate.ablation_tasks", e.ablation_tasks, self.exp.tasks, env)
+
+    def missing_inputs(self) -> list[str]:
+        """The flags this config needs a value for before a run can start (its outside services and files)."""
+        missing = []
+        if self.vla == "openpi" and not self.vla_url:
+            missing.append("--vla-url ws://HOST:PORT (the openpi policy server)")
+        if self.sft.backend == "qwen3vl" and not self.sft.model:
+            missing.append("--sft.model PATH (the Qwen3-VL checkpoint folder the LFP starts from)")
+        if self.narrate.narrator == "vlm" and not self.narrate.endpoint:
+            missing.append(
+                "--narrate.endpoint URL (the narrator VLM's OpenAI-compatible base URL, e.g. http://HOST:8001/v1)"
+            )
+        if self.search.perturber == "llm" and not self.search.endpoint:
+            missing.append("--search.endpoint URL (the perturber LLM's OpenAI-compatible base URL)")
+        return missing
+
+    def check_inputs(self) -> None:
+        """Raise one ``ConfigError`` listing every missing flag (``missing_inputs``); every stage calls it first."""
+        missing = self.missing_inputs()
+        if missing:
+            lines = "\n".join(f"  {m}" for m in missing)
+            raise ConfigError(f"this run needs {len(missing)} more input(s); pass:\n{lines}")
 
 
-def parse_context(text: str) -> tuple[str, str]:
-    """'viewpoint/nominal' -> ('viewpoint', 'nominal'); a bare condition means the nominal instruction."""
+def parse_context(text: str, env: str | None = None) -> tuple[str, str]:
+    """'viewpoint/nominal' -> ('viewpoint', 'nominal'); a bare condition means the nominal instruction.
+
+    With ``env`` the names are checked against that benchmark's; without, only the form is (a
+    ``PipelineConfig`` has checked its contexts against its own benchmark already).
+    """
     condition, _, perturbation = text.partition("/")
     perturbation = perturbation or "nominal"
-    check_name("context condition", condition, CONDITIONS)
-    check_name("context perturbation", perturbation, PERTURBATIONS)
+    if not condition or "/" in perturbation:
+        raise ConfigError(
+            f"context {text!r} must be CONDITION or CONDITION/PERTURBATION, e.g. viewpoint/sood1"
+        )
+    if env is not None:
+        bench = get_benchmark(env)
+        _check_names("context condition", (condition,), bench.conditions, env)
+        _check_names("context perturbation", (perturbation,), bench.perturbations, env)
     return condition, perturbation
 
 
@@ -336,6 +475,14 @@ def _quick() -> PipelineConfig:
             compose_rollouts=3,
             compose_methods=("vla", "rft", "cp"),
             sweep_splits=5,
+            # E3, E5, E6 at CI sizes: E5 searches one task, E6 times 2 short episodes per arm
+            ablation=True,
+            ablation_tasks=("cube_sort",),
+            ablation_rollouts=2,
+            scaling_sizes=(1, 3),
+            scaling_rollouts=1,
+            latency_episodes=2,
+            latency_max_steps=50,
         ),
     )
 
@@ -364,6 +511,14 @@ def _demo() -> PipelineConfig:
             perturbations=("nominal", "sood3"),
             rollouts=4,
             compose_rollouts=6,
+            # E3, E5, E6 sized to add about 3.5 minutes (docs/pipeline.md)
+            ablation=True,
+            ablation_tasks=("cube_sort", "marker_block"),
+            ablation_rollouts=6,
+            scaling_sizes=(3, 10),
+            scaling_rollouts=2,
+            latency_episodes=4,
+            latency_max_steps=150,
         ),
     )
 
@@ -372,7 +527,50 @@ def _paper() -> PipelineConfig:
     return PipelineConfig(run=Path("runs/paper"), batch_size=128, evaluate=EvaluateConfig(ablation=True))
 
 
-PRESETS: dict[str, PipelineConfig] = {"demo": _demo(), "quick": _quick(), "paper": _paper()}
+def _libero_ood() -> PipelineConfig:
+    """LIBERO-OOD with pi0.5 at the paper's sizes (docs/libero.md); the outside services have no defaults."""
+    from vlasteer.envs.libero.tasks import PERTURBATIONS as LIBERO_PERTURBATIONS
+    from vlasteer.envs.libero.tasks import compose_tasks
+    from vlasteer.envs.libero.tasks import libero10_tasks
+
+    scene = "visual_viewpoint"  # the LFP's training scene, visually out of distribution for pi0.5-LIBERO
+    return PipelineConfig(
+        run=Path("runs/libero-ood"),
+        env="libero",
+        vla="openpi",
+        batch_size=8,
+        device="auto",
+        exp=ExpConfig(tasks=tuple(libero10_tasks()), condition=scene, rollouts=50),
+        narrate=NarrateConfig(narrator="vlm"),
+        sft=SFTStageConfig(backend="qwen3vl", model="", train=train_preset("qwen3vl", "sft")),
+        search=SearchConfig(contexts=(f"{scene}/nominal",), candidates=16, perturber="llm"),
+        rft=RFTStageConfig(rollouts=50, train=train_preset("qwen3vl", "rft")),
+        # held out from π^RFT and ψ (both trained in visual_viewpoint on the nominal instruction)
+        calibrate=CalibrateConfig(
+            conditions=("visual_scene", "visual_scene_viewpoint"),
+            perturbations=("sood1", "sood2", "sood3", "sood4"),
+            rollouts=20,
+        ),
+        evaluate=EvaluateConfig(
+            conditions=("libero10", "visual_scene", "visual_viewpoint", "visual_scene_viewpoint"),
+            perturbations=LIBERO_PERTURBATIONS,
+            rollouts=50,
+            compose_tasks=tuple(compose_tasks()),
+            compose_condition=scene,
+            compose_rollouts=50,
+            # E3 and E6 fine-tune and time the built-in VLA on the tabletop; they do not apply to pi0.5 here
+            scaling_sizes=(),
+            latency=False,
+        ),
+    )
+
+
+PRESETS: dict[str, PipelineConfig] = {
+    "demo": _demo(),
+    "quick": _quick(),
+    "paper": _paper(),
+    "libero-ood": _libero_ood(),
+}
 
 
 # -- the snapshot -----------------------------------------------------------------------------------

@@ -119,7 +119,9 @@ class RunDir:
         return stage in self.stages()
 
     def vla_identity(self) -> str:
-        """sha256 prefix of the VLA checkpoint file, so a run records which VLA each stage ran against."""
+        """sha256 prefix of the VLA checkpoint file (openpi: the server URL), so a run records which VLA each stage ran against."""
+        if self.config.vla == "openpi":
+            return f"openpi:{self.config.vla_url}"
         from vlasteer.vlas.builtin import DEFAULT_CHECKPOINT
 
         path = Path(self.config.vla_checkpoint or DEFAULT_CHECKPOINT)
@@ -152,18 +154,32 @@ class RunDir:
             return make_executor("ray", address=c.ray_address or None)
         return make_executor("inprocess")
 
-    def env_factory(self, batch_size: int | None = None):
-        from vlasteer.envs.tabletop import TabletopConfig
-        from vlasteer.envs.tabletop import TabletopEnv
+    @property
+    def benchmark(self):
+        """The run's ``phases.benchmarks.Benchmark`` (names, instructions, env factory)."""
+        from vlasteer.phases.benchmarks import get_benchmark
 
-        return partial(TabletopEnv, batch_size or self.config.batch_size, TabletopConfig())
+        return get_benchmark(self.config.env)
+
+    def instruction(self, task: str, perturbation: str = "nominal") -> str:
+        """The instruction the benchmark gives ``task`` under ``perturbation``."""
+        return self.benchmark.instruction(task, perturbation)
+
+    def env_factory(self, batch_size: int | None = None):
+        """Picklable factory of the run's vectorised env (tabletop or LIBERO) with B = ``batch_size``."""
+        c = self.config
+        return self.benchmark.env_factory(batch_size or c.batch_size, c.libero if c.env == "libero" else None)
 
     def vla_factory(self):
+        """Picklable factory of the run's VLA: the built-in one, or an openpi client of ``vla_url``."""
+        c = self.config
+        if c.vla == "openpi":
+            from vlasteer.phases.factories import openpi_vla
+
+            return partial(openpi_vla, c.env, c.vla_url, c.vla_api_key, c.vla_timeout_s, c.vla_connections)
         from vlasteer.phases.factories import builtin_vla
 
-        return partial(
-            builtin_vla, None if self.config.vla_checkpoint is None else str(self.config.vla_checkpoint)
-        )
+        return partial(builtin_vla, None if c.vla_checkpoint is None else str(c.vla_checkpoint))
 
     def run_jobs(self, jobs: Sequence[Any]) -> list[list[Any]]:
         """Run jobs through the configured executor, skipping and recording episodes in the store."""
@@ -196,11 +212,24 @@ def _run_from_argv(argv: Sequence[str]) -> Path | None:
     return None
 
 
+def _config_alias(argv: list[str]) -> list[str]:
+    """``--config NAME`` (the name issue #9 and docs/libero.md use) is ``--preset NAME``."""
+    out = []
+    for arg in argv:
+        if arg == "--config":
+            out.append("--preset")
+        elif arg.startswith("--config="):
+            out.append("--preset=" + arg.split("=", 1)[1])
+        else:
+            out.append(arg)
+    return out
+
+
 def stage_config(
     argv: Sequence[str] | None, prog: str, description: str, *, require_run: bool = True
 ) -> PipelineConfig:
     """Parse a stage command's flags, starting from RUN/config.json when the run has one, else a preset."""
-    argv = list(argv or [])
+    argv = _config_alias(list(argv or []))
     run = _run_from_argv(argv)
     presets: dict[str, PipelineConfig] = dict(PRESETS)
     default = "demo"
@@ -215,7 +244,12 @@ def stage_config(
 
 
 def open_run(cfg: PipelineConfig) -> RunDir:
-    """The run directory of ``cfg``, with its config snapshot written (or refreshed)."""
+    """The run directory of ``cfg``, with its config snapshot written (or refreshed).
+
+    Raises ``ConfigError`` listing every missing input flag (``PipelineConfig.check_inputs``) before
+    anything is written.
+    """
+    cfg.check_inputs()
     run = RunDir(cfg)
     run.root.mkdir(parents=True, exist_ok=True)
     old = run.path(CONFIG)

@@ -5,7 +5,10 @@
     vlasteer search --run runs/x --search.mode phrase         # the E5 phrase-level ablation
 
 For each (task, context = CONDITION/PERTURBATION):
-1. π^SFT drives the VLA closed-loop for one rollout; its prompt at every replan step is the seed sequence ℓ̄_0:T;
+1. π^SFT drives the VLA closed-loop; its prompt at every replan step is the seed sequence ℓ̄_0:T. The paper
+   uses one rollout; here ``search.seed_rollouts`` rollouts run and the first successful one gives ℓ̄ (the
+   first rollout when none succeeds), because a failed rollout's language is mostly the LFP stuck on one
+   subtask, a poor seed for every rewrite;
 2. the perturber rewrites it N ways (grammar by default; trajectory mode); the seed is one more candidate;
 3. Δ̂ by Monte Carlo: candidate rollout i replays the candidate open-loop by replan step (``OpenLoopSequence``)
    from seed S + i; base rollout i uses the task instruction from the independent seed S + 50000 + i;
@@ -80,7 +83,11 @@ def _state_path(run: RunDir, task: str, context: str) -> Path:
 
 
 def seed_sequences(run: RunDir, pairs: list[tuple[str, str]]) -> dict[tuple[str, str], list[str]]:
-    """ℓ̄_0:T per (task, context): the prompts π^SFT gave the VLA in one closed-loop rollout."""
+    """ℓ̄_0:T per (task, context): the prompts π^SFT gave the VLA in a closed-loop rollout.
+
+    ``search.seed_rollouts`` rollouts on consecutive seeds; the first successful one (lowest seed) gives
+    the sequence, or the first rollout when none succeeded. ``seed_rollouts = 1`` is the paper's rule.
+    """
     from vlasteer.executor import Job
     from vlasteer.phases.factories import closed_loop
     from vlasteer.rollout import RolloutConfig
@@ -97,7 +104,10 @@ def seed_sequences(run: RunDir, pairs: list[tuple[str, str]]) -> dict[tuple[str,
                 env=run.env_factory(),
                 vla=run.vla_factory(),
                 source=partial(closed_loop, sft, c.device),
-                specs=(EpisodeSpec(task, condition, first, perturbation),),
+                specs=tuple(
+                    EpisodeSpec(task, condition, first + i, perturbation)
+                    for i in range(c.search.seed_rollouts)
+                ),
                 rollout=RolloutConfig(progress=False, rng_seed=c.seed),
                 meta={"stage": "search", "source": "sft_closed_loop"},
             )
@@ -105,13 +115,20 @@ def seed_sequences(run: RunDir, pairs: list[tuple[str, str]]) -> dict[tuple[str,
     results = run.run_jobs(jobs)
     out = {}
     for pair, rs in zip(pairs, results, strict=True):
-        r = rs[0]
-        if not r.ok or not r.prompts:
+        chosen = choose_seed_rollout(rs)
+        if chosen is None:
+            errors = "; ".join(sorted({str(r.error) for r in rs}))
             raise VlasteerError(
-                f"the seed rollout of {pair} failed ({r.error}); rerun `vlasteer search` to retry it"
+                f"every seed rollout of {pair} failed to run ({errors}); rerun `vlasteer search` to retry them"
             )
-        out[pair] = list(r.prompts)
+        out[pair] = list(chosen.prompts)
     return out
+
+
+def choose_seed_rollout(results: Sequence[Any]) -> Any | None:
+    """The first successful rollout by episode seed, else the first that ran; None when none ran."""
+    usable = sorted((r for r in results if r.ok and r.prompts), key=lambda r: r.spec.seed)
+    return next((r for r in usable if r.success), usable[0] if usable else None)
 
 
 def _candidates(
@@ -198,8 +215,6 @@ def run_search(run: RunDir) -> dict[str, Any]:
     """Every (task, context) search to completion; returns and writes ``results_path(run)``."""
     from tqdm.auto import tqdm
 
-    from vlasteer.envs.tabletop.tasks import get_task
-
     t0 = time.perf_counter()
     c = run.config
     pairs = [(t, ctx) for t in c.exp.tasks for ctx in c.search.contexts]
@@ -215,7 +230,7 @@ def run_search(run: RunDir) -> dict[str, Any]:
     searches, cands, prefixes = {}, {}, {}
     for task, context in pairs:
         _, perturbation = parse_context(context)
-        instruction = get_task(task).instruction_for(perturbation)
+        instruction = run.instruction(task, perturbation)
         cands[(task, context)] = _candidates(run, task, context, seeds[(task, context)], instruction)
         path = _state_path(run, task, context)
         searches[(task, context)] = (

@@ -30,10 +30,16 @@ def checkpoint_path(run: RunDir) -> Path:
     return run.path("checkpoints", "vla_sft.pt")
 
 
-def demos(run: RunDir, horizon: int) -> dict[str, np.ndarray | list[str]]:
-    """Per-step BC samples from D_RFT's successful episodes: images, state, prompt, action chunk (H, A)."""
+def rft_keys(run: RunDir, per_pair: int | None = None) -> list[str]:
+    """Store keys of D_RFT's successful episodes: all of them, or the first ``per_pair`` per (task, context)."""
     info = json.loads(require(run.path("datasets", "D_rft.json"), "rft").read_text())
-    keys = [k for pair in info["pairs"] for k in pair.get("keys", [])]
+    return [k for pair in info["pairs"] for k in pair.get("keys", [])[:per_pair]]
+
+
+def demos(run: RunDir, horizon: int, keys: list[str] | None = None) -> dict[str, np.ndarray | list[str]]:
+    """Per-step BC samples from D_RFT's successful episodes (or the stored episodes ``keys``): images,
+    state, prompt, action chunk (H, A)."""
+    keys = rft_keys(run) if keys is None else keys
     if not keys:
         raise VlasteerError(
             "D_RFT lists no successful episodes, so there is nothing to fine-tune π^VLA-SFT on; "
@@ -57,21 +63,29 @@ def demos(run: RunDir, horizon: int) -> dict[str, np.ndarray | list[str]]:
     return out
 
 
-def train_vla_sft(run: RunDir) -> Path:
-    """Fine-tune the built-in VLA on D_RFT's successful rollouts (reused when already written)."""
+def train_vla_sft(
+    run: RunDir, keys: list[str] | None = None, out: Path | None = None, steps: int | None = None
+) -> Path:
+    """Fine-tune the built-in VLA on D_RFT's successful rollouts (reused when already written).
+
+    E3 passes a subset: ``keys`` (stored episodes), ``out`` (its checkpoint) and ``steps`` (default
+    ``vla_sft.steps``).
+    """
     import torch
 
     from vlasteer.vlas.builtin import load_builtin_vla
     from vlasteer.vlas.builtin.policy import save_checkpoint
 
-    out = checkpoint_path(run)
+    out = checkpoint_path(run) if out is None else out
     if out.is_file():
         return out
     c = run.config.vla_sft
+    steps = c.steps if steps is None else steps
     t0 = time.perf_counter()
     vla = load_builtin_vla(None if run.config.vla_checkpoint is None else run.config.vla_checkpoint)
     net = vla.net
-    data = demos(run, net.cfg.action_horizon)
+    keys = rft_keys(run) if keys is None else keys
+    data = demos(run, net.cfg.action_horizon, keys)
     prompts = sorted(set(data["prompt"]))
     table = torch.from_numpy(vla.encoder.encode(prompts))
     prompt_idx = torch.tensor([prompts.index(p) for p in data["prompt"]])
@@ -86,7 +100,12 @@ def train_vla_sft(run: RunDir) -> Path:
     losses = []
     from tqdm.auto import tqdm
 
-    bar = tqdm(range(c.steps), desc="fine-tune VLA-SFT", disable=not run.config.progress, dynamic_ncols=True)
+    bar = tqdm(
+        range(steps),
+        desc=f"fine-tune VLA-SFT ({len(keys)} episodes)",
+        disable=not run.config.progress,
+        dynamic_ncols=True,
+    )
     for _ in bar:
         ii = torch.randint(0, n, (min(c.batch_size, n),), generator=gen)
         cond = net.encode(agent[ii], wrist[ii], state[ii], table[prompt_idx[ii]])
@@ -99,15 +118,15 @@ def train_vla_sft(run: RunDir) -> Path:
     net.eval()
     summary = {
         "samples": n,
-        "episodes": len(set(data["prompt"])),
-        "steps": c.steps,
+        "episodes": len(keys),
+        "steps": steps,
         "first_loss": losses[0],
         "final_loss": float(np.mean(losses[-10:])),
         "seconds": time.perf_counter() - t0,
     }
     save_checkpoint(net, out, vla_sft=summary)
     print(
-        f"vla-sft: {c.steps} BC steps on {n} samples, loss {losses[0]:.3f} -> {summary['final_loss']:.3f} -> {out}",
+        f"vla-sft: {steps} BC steps on {n} samples, loss {losses[0]:.3f} -> {summary['final_loss']:.3f} -> {out}",
         file=sys.stderr,
     )
     return out

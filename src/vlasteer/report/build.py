@@ -60,8 +60,9 @@ EXPERIMENTS: dict[str, tuple[str, str, str]] = {
     "E3": (
         "Data scaling",
         "Figure “ftdata”",
-        "fine-tune RFT (and VLA-SFT) on 10, 30 and 50 successful rollouts (`vlasteer rft --run DIR "
-        "--rft.rollouts N`) and evaluate each, in a preset that writes E3; see docs/pipeline.md.",
+        "`vlasteer evaluate --run DIR` with `--evaluate.scaling-sizes 10 30 50` (each at most `--rft.rollouts`): "
+        "π^RFT and π^VLA-SFT fine-tuned on the first s successful ℓ* rollouts of D_RFT, closed loop in the "
+        "nominal, visual and semantic settings; `--evaluate.scaling-sizes` empty turns it off.",
     ),
     "E4": (
         "Refusal and conformal calibration",
@@ -72,13 +73,14 @@ EXPERIMENTS: dict[str, tuple[str, str, str]] = {
     "E5": (
         "Search ablations",
         "Table “search ablations”",
-        "the ablation runs: phrase-level search (`vlasteer search --run DIR --search.mode phrase`) and the "
-        "open-loop static rewrite, each evaluated, in a preset that writes E5; see docs/pipeline.md.",
+        "`vlasteer evaluate --run DIR --evaluate.ablation` (on in every preset): static-rewrite and "
+        "phrase-level searches beside the trajectory-level one, each ℓ* replayed on fresh seeds.",
     ),
     "E6": (
         "Inference latency",
         "Table “inference time”",
-        "a preset that times the VLA alone and the steered VLA, synchronous and asynchronous; see docs/pipeline.md.",
+        "`vlasteer evaluate --run DIR` (`--evaluate.latency`, on by default): the VLA alone and steered by the "
+        "run's π^RFT, synchronous and asynchronous, free-running and paced; also `bench/steering_latency.py`.",
     ),
     "E7": (
         "Successful trajectory length",

@@ -156,26 +156,39 @@ def q1_compose(exps: Mapping[str, Experiment]) -> Claim:
 
 
 def q1_scaling(exps: Mapping[str, Experiment]) -> Claim:
-    statement = "RFT with 10 successful rollouts matches or beats VLA-SFT with 50, in every setting."
+    """The paper: RFT with 10 rollouts matches or beats VLA-SFT with 50. A run with other sizes compares
+    RFT at its smallest size against VLA-SFT at its largest (the paper's 10 and 50)."""
     exp = exps.get("E3")
     curves = data.scaling(exp)
     rft, sft = curves.get("RFT", {}), curves.get("VLA-SFT", {})
+    rft_sizes = sorted({k for by in rft.values() for k in by})
+    sft_sizes = sorted({k for by in sft.values() for k in by})
+    lo_k = rft_sizes[0] if rft_sizes else 10
+    hi_k = sft_sizes[-1] if sft_sizes else 50
+    statement = (
+        f"RFT with {lo_k} successful rollouts matches or beats VLA-SFT with {hi_k}, in every setting"
+        + (" (the paper: 10 and 50)." if (lo_k, hi_k) != (10, 50) else ".")
+    )
     checks = []
     for setting in rft:
-        lo, hi = rft[setting].get(10), sft.get(setting, {}).get(50)
+        if data.is_pooled(setting):
+            continue
+        lo, hi = rft[setting].get(lo_k), sft.get(setting, {}).get(hi_k)
         if lo is not None and hi is not None:
             cmp = Comparison(lo, hi)
-            checks.append((cmp.at_least(), f"{setting}: " + cmp.words("RFT@10", "VLA-SFT@50")))
+            checks.append((cmp.at_least(), f"{setting}: " + cmp.words(f"RFT@{lo_k}", f"VLA-SFT@{hi_k}")))
     verdict, evidence = _all_hold(checks)
     if not checks:
-        evidence = "E3 was not run." if exp is None else _missing("E3", "RFT@10 and VLA-SFT@50 points")
+        evidence = (
+            "E3 was not run." if exp is None else _missing("E3", f"RFT@{lo_k} and VLA-SFT@{hi_k} points")
+        )
     return Claim(
         "Q1-scaling",
         "Q1",
         statement,
         verdict,
         evidence,
-        "A = RFT@10, B = VLA-SFT@50; " + AT_LEAST_RULE,
+        f"A = RFT@{lo_k}, B = VLA-SFT@{hi_k} (the smallest and largest sizes run); " + AT_LEAST_RULE,
         ("E3",),
     )
 
@@ -261,8 +274,8 @@ def q3_ablation(exps: Mapping[str, Experiment], rival: str, statement: str, cid:
     cells = data.ablation(exp)
     names = {
         "open_loop": "open-loop static rewrite",
-        "phrase": "phrase-level CL",
-        "trajectory": "trajectory-level CL",
+        "phrase": "phrase-level",
+        "trajectory": "trajectory-level",
     }
     if "trajectory" not in cells or rival not in cells:
         evidence = "E5 was not run." if exp is None else _missing("E5", f"trajectory and {rival} success")
@@ -310,7 +323,11 @@ CLAIMS: tuple[Callable[[Mapping[str, Experiment]], Claim], ...] = (
         e, "RFT", "NR", "Refusal improves success: RFT (threshold 0) beats never refusing (NR).", "Q2-refusal"
     ),
     lambda e: q2_refusal(
-        e, "CP", "RFT", "Conformalisation improves success further: CP (α = 0.1) beats RFT.", "Q2-conformal"
+        e,
+        "CP",
+        "RFT",
+        f"Conformalisation improves success further: CP (α = {data.target_alpha(e.get('E4')):g}) beats RFT.",
+        "Q2-conformal",
     ),
     q2_fpr_at_alpha,
     q2_tracks_alpha,

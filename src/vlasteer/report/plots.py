@@ -230,25 +230,32 @@ def plot_e6(exp: Experiment | None, out: Path) -> Path | None:
     if not rows:
         return None
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(6.0, 3.0))
+    fig, ax = plt.subplots(figsize=(6.4, 0.45 * len(rows) + 1.6))
     labels = [r.config for r in rows]
     vla = [r.vla_ms.mean if r.vla_ms else 0.0 for r in rows]
     lfp = [r.lfp_ms.mean if r.lfp_ms else 0.0 for r in rows]
     if not any(vla) and not any(lfp):  # only totals are known
         vla = [r.total_ms.mean if r.total_ms else 0.0 for r in rows]
     total_se = [r.total_ms.se if r.total_ms else 0.0 for r in rows]
+    # the rest of the wall time per round (environment, robot-clock waits) when the total is known
+    rest = [
+        max(0.0, r.total_ms.mean - v - lf) if r.total_ms else 0.0
+        for r, v, lf in zip(rows, vla, lfp, strict=False)
+    ]
     ys = range(len(rows))
     ax.barh(ys, vla, color=COLORS["VLA"], label="VLA")
-    ax.barh(ys, lfp, left=vla, color=COLORS["RFT"], label="LFP (+ gate)", xerr=total_se, capsize=3)
-    for y, r, v, lf in zip(ys, rows, vla, lfp, strict=False):
+    ax.barh(ys, lfp, left=vla, color=COLORS["RFT"], label="LFP on the critical path (+ gate)")
+    left = [v + lf for v, lf in zip(vla, lfp, strict=False)]
+    ax.barh(ys, rest, left=left, color="#dddddd", label="environment, clock wait", xerr=total_se, capsize=3)
+    for y, r, x, o in zip(ys, rows, left, rest, strict=False):
         hz = f"  {r.replan_hz:.1f} Hz" if r.replan_hz else ""
-        ax.text(v + lf, y, hz, va="center", fontsize=8)
+        ax.text(x + o, y, hz, va="center", fontsize=8)
     ax.set_yticks(list(ys))
     ax.set_yticklabels(labels)
     ax.invert_yaxis()
-    ax.set_xlabel("ms per replanning step")
+    ax.set_xlabel("ms per replanning step (bar length: total wall time per round)")
     ax.set_title("E6: latency per replanning step (± 1 s.e. of the total)")
-    ax.legend(frameon=False, fontsize=8, loc="lower right")
+    ax.legend(frameon=False, fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.18), ncol=3)
     return _save(fig, out / "e6_latency.png")
 
 

@@ -36,6 +36,9 @@ from vlasteer.errors import VlasteerError
 REPLAN_STEPS = 5
 """openpi's LIBERO example replans every 5 steps, so the server's chunk must hold at least 5."""
 
+EXPECTED_ACTION_DIM = {"libero": ACTION_DIM, "tabletop": 3}
+"""The action dimension each env takes (the tabletop's ``vlasteer.envs.tabletop.ACTION_DIM``)."""
+
 
 @dataclass(frozen=True)
 class LiberoPreflightConfig:
@@ -55,10 +58,14 @@ class LiberoPreflightConfig:
     """Seconds each network check may take (the action-shape probe runs one pi0.5 inference)."""
     check_simulator: bool = True
     """Check that LIBERO and a headless GL backend are usable on this machine."""
+    adapter: str = "libero"
+    """The env the VLA server must fit: ``libero`` (7-d actions) or ``tabletop`` (the built-in env's 3-d actions)."""
 
     def __post_init__(self) -> None:
         if not self.timeout_s > 0:
             raise ConfigError(f"timeout_s must be positive seconds, got {self.timeout_s}")
+        if self.adapter not in EXPECTED_ACTION_DIM:
+            raise ConfigError(f"adapter must be one of {sorted(EXPECTED_ACTION_DIM)}, got {self.adapter!r}")
 
 
 @dataclass
@@ -87,6 +94,7 @@ def check_vla(config: LiberoPreflightConfig, report: PreflightReport) -> None:
     from vlasteer.vlas.openpi import OpenPIClientConfig
     from vlasteer.vlas.openpi import OpenPIVLA
     from vlasteer.vlas.openpi import check_health
+    from vlasteer.vlas.openpi import get_adapter
     from vlasteer.vlas.openpi import protocol
 
     try:
@@ -104,7 +112,7 @@ def check_vla(config: LiberoPreflightConfig, report: PreflightReport) -> None:
     report.passed.append(f"vla_url: {protocol.health_url(url)} answers 200")
     client_config = OpenPIClientConfig(
         url=url,
-        adapter="libero",
+        adapter=config.adapter,
         api_key=config.api_key or None,
         connect_timeout_s=config.timeout_s,
         request_timeout_s=config.timeout_s,
@@ -112,7 +120,8 @@ def check_vla(config: LiberoPreflightConfig, report: PreflightReport) -> None:
         num_connections=1,
         replan_steps=REPLAN_STEPS,
     )
-    client = OpenPIVLA(client_config, adapter=openpi_adapter())
+    adapter = openpi_adapter() if config.adapter == "libero" else get_adapter(config.adapter)
+    client = OpenPIVLA(client_config, adapter=adapter)
     try:
         # metadata when the server states the shape, else one probe inference (openpi's servers state none)
         meta = client.metadata
@@ -124,7 +133,13 @@ def check_vla(config: LiberoPreflightConfig, report: PreflightReport) -> None:
     finally:
         client.close()
     report.vla = {"action_horizon": horizon, "action_dim": dim, "replan_steps": REPLAN_STEPS}
-    if dim != ACTION_DIM:
+    expected = EXPECTED_ACTION_DIM[config.adapter]
+    if config.adapter != "libero" and dim != expected:
+        report.failures.append(
+            f"vla_url: the server at {url} returns {dim}-d actions but the {config.adapter} env takes {expected}; "
+            "it serves another embodiment. Serve the built-in VLA (vlasteer serve-vla) or fix vla_url"
+        )
+    elif dim != ACTION_DIM:
         report.failures.append(
             f"vla_url: the server at {url} returns {dim}-d actions but LIBERO takes {ACTION_DIM} (6 OSC_POSE deltas "
             "+ gripper); it serves another embodiment (pi0.5-DROID uses 8). Serve pi05_libero or fix vla_url"

@@ -1,0 +1,116 @@
+"""Issue 6's acceptance test: π^RFT closed loop against π^SFT and the base VLA in the LFP's training scene.
+
+    OMP_NUM_THREADS=1 .venv/bin/python bench/training_condition.py --run runs/demo --rollouts 50 \
+        --json docs/results/training_condition.json
+
+Takes a finished run directory (``vlasteer demo`` or ``vlasteer pipeline``) and rolls each method
+``--rollouts`` times per training task in ``exp.condition`` with the nominal instruction, on fresh seeds
+(the evaluation block + 40 000: no stage, and not the evaluation's own E1 episodes, used them) that are
+the same for every method, so per-task differences are paired. Episodes go into the run's store under
+``bench/training_condition/...``, so an interrupted run resumes.
+
+Reports per task and pooled: success ± s.e. per method, and the paired differences RFT − SFT and
+RFT − VLA with their s.e. (the s.e. of the mean of per-episode differences on shared seeds).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from vlasteer.config import write_json
+from vlasteer.environment import EpisodeSpec
+from vlasteer.executor import Job
+from vlasteer.phases.evaluate import source_factory
+from vlasteer.phases.presets import load_snapshot
+from vlasteer.phases.rundir import RunDir
+from vlasteer.phases.rundir import stage_seed
+from vlasteer.rollout import RolloutConfig
+
+SEED_OFFSET = 40_000
+
+
+def rate(x: np.ndarray) -> dict[str, float]:
+    p = float(x.mean()) if len(x) else math.nan
+    return {"rate": p, "se": math.sqrt(p * (1 - p) / len(x)) if len(x) else math.nan, "n": len(x)}
+
+
+def paired(a: np.ndarray, b: np.ndarray) -> dict[str, float]:
+    d = a.astype(float) - b.astype(float)
+    return {
+        "diff": float(d.mean()),
+        "se": float(d.std(ddof=1) / math.sqrt(len(d))) if len(d) > 1 else math.nan,
+    }
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--run", required=True, type=Path, help="a finished run directory")
+    ap.add_argument("--rollouts", type=int, default=50, help="episodes per (method, task)")
+    ap.add_argument(
+        "--methods", default="vla,sft,rft", help="comma-separated, from vla, base, sft, rft, cp, nr"
+    )
+    ap.add_argument("--json", default="", help="write the table here")
+    args = ap.parse_args()
+    import torch
+
+    torch.set_num_threads(1)
+    cfg = replace(load_snapshot(args.run / "config.json"), run=args.run)
+    run = RunDir(cfg)
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    cond, first = cfg.exp.condition, stage_seed("evaluate", cfg.seed) + SEED_OFFSET
+    rollout = RolloutConfig(progress=False, rng_seed=cfg.seed)
+    plan = [(m, t) for m in methods for t in cfg.exp.tasks]
+    jobs = [
+        Job(
+            name=f"bench/training_condition/{m}/{t}",
+            env=run.env_factory(),
+            vla=run.vla_factory(),
+            source=source_factory(run, m),
+            specs=tuple(EpisodeSpec(t, cond, first + i, "nominal") for i in range(args.rollouts)),
+            rollout=rollout,
+            meta={"stage": "bench", "method": m},
+        )
+        for m, t in plan
+    ]
+    results = run.run_jobs(jobs)
+    outcome: dict[tuple[str, str], np.ndarray] = {}
+    for key, rs in zip(plan, results, strict=True):
+        by_seed = {r.spec.seed: r for r in rs}
+        outcome[key] = np.array([by_seed[s].success if by_seed[s].ok else np.nan for s in sorted(by_seed)])
+    rows = []
+    for task in [*cfg.exp.tasks, "pooled"]:
+        tasks = list(cfg.exp.tasks) if task == "pooled" else [task]
+        vec = {m: np.concatenate([outcome[(m, t)] for t in tasks]) for m in methods}
+        ok = np.all([~np.isnan(v) for v in vec.values()], axis=0)
+        row = {"task": task, **{m: rate(vec[m][ok]) for m in methods}}
+        for other in ("sft", "vla"):
+            if "rft" in vec and other in vec:
+                row[f"rft_minus_{other}"] = paired(vec["rft"][ok], vec[other][ok])
+        rows.append(row)
+    out = {
+        "run": str(args.run),
+        "condition": cond,
+        "perturbation": "nominal",
+        "rollouts_per_task": args.rollouts,
+        "methods": methods,
+        "rows": rows,
+    }
+    header = ["task", *methods] + [k for k in ("rft_minus_sft", "rft_minus_vla") if k in rows[0]]
+    print("| " + " | ".join(header) + " |\n|" + "---|" * len(header))
+    for r in rows:
+        cells = [r["task"]] + [f"{100 * r[m]['rate']:.1f} ± {100 * r[m]['se']:.1f}" for m in methods]
+        cells += [f"{100 * r[k]['diff']:+.1f} ± {100 * r[k]['se']:.1f}" for k in header[1 + len(methods) :]]
+        print("| " + " | ".join(cells) + " |")
+    if args.json:
+        write_json(args.json, out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
