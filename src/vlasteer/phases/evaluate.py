@@ -777,6 +777,37 @@ def experiment_e8(run: RunDir) -> Experiment:
         notes.append(
             f"The method comparison is imported from {bench.name} ({data.get('note', '')}), not measured on this run's tabletop."
         )
+    tabletop = bench.with_name("search_efficiency_tabletop.json")
+    if tabletop.is_file():
+        data = json.loads(tabletop.read_text())
+        pooled = [r for r in data["rows"] if r["problem"] == "all"]
+        tables.append(
+            Table(
+                "Tabletop searches (bench/search_efficiency_tabletop.py), pooled over its problems: "
+                "rollouts spent vs P(chosen within 0.05 of the true best)",
+                ("method", "rollouts", "rounds", "P(within 0.05)", "regret", "winner's-curse bias of Δ̂"),
+                tuple(
+                    (
+                        r["method"],
+                        Cell(r["spent"], r.get("spent_se", 0.0), 0),
+                        Cell(r["rounds"], r.get("rounds_se", 0.0), 0),
+                        Cell(r["good"], r.get("good_se", 0.0), 0),
+                        Cell(r["regret"], r.get("regret_se", 0.0), 0),
+                        Cell(r["bias"], r.get("bias_se", 0.0), 0),
+                    )
+                    for r in pooled
+                ),
+                percent=False,
+            )
+        )
+        series["tabletop"] = pooled
+        met = {m: v["met"] for m, v in data.get("verdicts", {}).items()}
+        notes.append(
+            f"The tabletop comparison is imported from {tabletop.name} ({len(data['problems'])} (task, context) "
+            "problems, truth from separate rollouts; docs/calibration.md), measured with the shipped VLA, not "
+            f"this run's. Target (adaptive as good with at most half of SH's rollouts) met by: "
+            f"{', '.join(m for m, ok in met.items() if ok) or 'none'}."
+        )
     return Experiment(
         "E8",
         "Search efficiency: successive halving against an adaptive method",

@@ -13,6 +13,7 @@ training resumes from its last checkpoint, so a rerun after a kill redoes nothin
 
 from __future__ import annotations
 
+import hashlib
 import json
 import sys
 import time
@@ -32,6 +33,11 @@ from vlasteer.phases.rundir import require
 from vlasteer.phases.rundir import stage_config
 from vlasteer.phases.rundir import stage_seed
 from vlasteer.phases.search import context_id
+
+
+def sequence_digest(sequence: list[str]) -> str:
+    """A short stable name for a language sequence (store job names)."""
+    return hashlib.sha1("\n".join(sequence).encode()).hexdigest()[:10]
 
 
 def collect(run: RunDir) -> dict:
@@ -56,7 +62,8 @@ def collect(run: RunDir) -> dict:
             condition, perturbation = parse_context(context)
             jobs.append(
                 Job(
-                    name=f"rft/{task}/{context_id(context)}/round{r}",
+                    # ℓ*'s digest is in the name: a redone search that picks another ℓ* never reuses these
+                    name=f"rft/{task}/{context_id(context)}/{sequence_digest(st['seq'])}/round{r}",
                     env=run.env_factory(),
                     vla=run.vla_factory(),
                     source=partial(OpenLoopSequence, tuple(st["seq"])),
