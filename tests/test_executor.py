@@ -180,3 +180,29 @@ def test_rollouts_over_an_openpi_server_match_in_process_and_stop_when_it_goes_d
     down = RolloutConfig(max_consecutive_vla_failures=2, progress=False)
     with pytest.raises(VLAUnavailableError, match="failed 2 calls in a row"):
         run_episodes(PointReachEnv(4), client, TaskInstruction(), specs, config=down)
+
+
+class _Closable:
+    def __init__(self, name: str) -> None:
+        self.name = name
+        self.closed = False
+
+    def close(self) -> None:
+        self.closed = True
+
+
+def test_the_worker_cache_closes_what_it_evicts_least_recently_used_first() -> None:
+    from vlasteer import executor
+
+    partial = functools.partial
+    executor._CACHE.clear()
+    try:
+        made = [executor._cached(partial(_Closable, f"env{i}")) for i in range(executor._CACHE_LIMIT)]
+        executor._cached(partial(_Closable, "env0"))  # used again: now the most recent
+        extra = executor._cached(partial(_Closable, "new"))
+        assert made[1].closed  # the least recently used went, and was closed
+        assert not made[0].closed
+        assert executor._cached(partial(_Closable, "env0")) is made[0]
+        assert not extra.closed
+    finally:
+        executor._CACHE.clear()

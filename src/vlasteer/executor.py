@@ -94,9 +94,14 @@ def _cached(factory: Callable[[], Any]) -> Any:
         key: Any = pickle.dumps(factory)
     except Exception:  # an unpicklable factory (a lambda) can only run in-process: key it by identity
         key = ("id", id(factory))  # the cache holds the factory, so its id is not reused
-    if key not in _CACHE:
+    if key in _CACHE:
+        _CACHE[key] = _CACHE.pop(key)  # most recently used last, so a job's env is never evicted by its VLA
+    else:
         if len(_CACHE) >= _CACHE_LIMIT:
-            _CACHE.pop(next(iter(_CACHE)))
+            _, evicted = _CACHE.pop(next(iter(_CACHE)))
+            close = getattr(evicted, "close", None)
+            if callable(close):  # a LIBERO env holds MuJoCo simulators and a GL context until closed
+                close()
         _CACHE[key] = (factory, factory())
     return _CACHE[key][1]
 
