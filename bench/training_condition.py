@@ -16,6 +16,8 @@ RFT − VLA with their s.e. (the s.e. of the mean of per-episode differences on 
 from __future__ import annotations
 
 import argparse
+import hashlib
+import json
 import math
 import sys
 from dataclasses import replace
@@ -66,9 +68,13 @@ def main() -> int:
     cond, first = cfg.exp.condition, stage_seed("evaluate", cfg.seed) + SEED_OFFSET
     rollout = RolloutConfig(progress=False, rng_seed=cfg.seed)
     plan = [(m, t) for m in methods for t in cfg.exp.tasks]
+    # the models' identity is in the job names: a copied or redone run never reuses these episodes
+    stages = json.loads((args.run / "stages.json").read_text())
+    trained = {k: stages.get(k, {}).get("finished_at") for k in ("sft", "rft", "fit_head", "calibrate")}
+    models = hashlib.sha1(json.dumps(trained, sort_keys=True).encode()).hexdigest()[:10]
     jobs = [
         Job(
-            name=f"bench/training_condition/{m}/{t}",
+            name=f"bench/training_condition/{models}/{m}/{t}",
             env=run.env_factory(),
             vla=run.vla_factory(),
             source=source_factory(run, m),

@@ -331,7 +331,7 @@ def test_cli_serves_until_interrupted(upstream, tmp_path):
         client._ws.close()
     finally:
         proc.send_signal(signal.SIGINT)
-        proc.wait(timeout=10)
+        proc.wait(timeout=60)  # ~2 s on an idle machine; a loaded 2-core CI box is far slower
     assert proc.returncode == 0
     assert json.loads(log.read_text().splitlines()[0])["prompt_out"] == "steer: go @5"
 

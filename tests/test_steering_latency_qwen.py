@@ -44,8 +44,9 @@ def qwen_lfp(bench, tmp_path_factory):
 def test_qwen_tiny_arm_steers_the_vla_with_qwen_language(bench, qwen_lfp, mode):
     env = bench.OracleView(TabletopEnv(num_envs=1, config=TabletopConfig()))
     echo = EchoPromptVLA(horizon=10, dim=env.action_dim, replan=5)
-    # a 0.1 s robot clock: the async worker's first generate (~0.1-0.3 s here) lands within the episode
-    vla = bench.PacedVLA(echo, period_s=0.1)
+    # a 0.5 s robot clock (4 s episode): the async worker's first generate (~0.1-0.3 s on an idle machine,
+    # over 1 s on a loaded one) lands within the episode
+    vla = bench.PacedVLA(echo, period_s=0.5)
     spec = EpisodeSpec(task=TRAIN_TASKS[0], condition="nominal", perturbation="sood2", seed=7)
     row = bench.run_arm(
         env, vla, mode, "qwen_tiny", [spec], seed=0, lfp={"qwen_tiny": qwen_lfp}, max_steps=40

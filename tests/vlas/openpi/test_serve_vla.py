@@ -97,7 +97,7 @@ def test_the_command_serves_until_ctrl_c():
             actions = client.infer(tabletop_obs(3), ["a", "b", "c"])
         np.testing.assert_allclose(actions, FakeVLA().infer(tabletop_obs(3), ["a", "b", "c"]), rtol=1e-6)
         process.send_signal(signal.SIGINT)
-        output, _ = process.communicate(timeout=15)
+        output, _ = process.communicate(timeout=60)  # ~2 s idle; generous for a loaded CI box
         assert process.returncode == 0, output
         assert "serving openpi_fakes:make_fake_vla (H=10, A=3, h=5)" in output
     finally:
