@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import signal
 import threading
 import time
 import urllib.error
@@ -311,7 +312,6 @@ def test_async_mode_never_waits_for_the_lfp(upstream, tmp_path):
 
 def test_cli_serves_until_interrupted(upstream, tmp_path):
     import os
-    import signal
     import subprocess
     import sys
     from pathlib import Path
@@ -321,7 +321,9 @@ def test_cli_serves_until_interrupted(upstream, tmp_path):
     log = tmp_path / "cli.jsonl"
     cmd = [sys.executable, "-m", "vlasteer.cli", "proxy", "--upstream", upstream.url, "--port", "0"]
     cmd += ["--steering", "steer_fakes:make_steering", "--log", str(log)]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, preexec_fn=_as_from_a_shell
+    )
     try:
         line = proc.stdout.readline()  # "vlasteer proxy: ws://127.0.0.1:PORT -> ..."
         assert line.startswith("vlasteer proxy: ws://127.0.0.1:"), line + proc.stderr.read()
@@ -334,6 +336,12 @@ def test_cli_serves_until_interrupted(upstream, tmp_path):
         proc.wait(timeout=60)  # ~2 s on an idle machine; a loaded 2-core CI box is far slower
     assert proc.returncode == 0
     assert json.loads(log.read_text().splitlines()[0])["prompt_out"] == "steer: go @5"
+
+
+def _as_from_a_shell() -> None:
+    """The child starts with SIGINT deliverable, as from a terminal, whatever the test process's signal state."""
+    signal.pthread_sigmask(signal.SIG_SETMASK, set())
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def test_cp_gate_psi_and_decision_are_logged_per_connection(upstream, tmp_path):

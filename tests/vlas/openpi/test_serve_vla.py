@@ -66,6 +66,12 @@ def test_build_server_uses_the_api_key_from_the_environment(monkeypatch):
             assert client.infer(tabletop_obs(2), ["a", "b"]).shape == (2, H, A)
 
 
+def _as_from_a_shell() -> None:
+    """The child starts with SIGINT deliverable, as from a terminal, whatever the test process's signal state."""
+    signal.pthread_sigmask(signal.SIG_SETMASK, set())
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _start_command(port: int) -> subprocess.Popen:
     """``vlasteer serve-vla`` serving the fake VLA, in a subprocess, once /healthz answers."""
     env = {
@@ -75,7 +81,12 @@ def _start_command(port: int) -> subprocess.Popen:
     }
     command = [sys.executable, "-m", "vlasteer.cli", "serve-vla", "--vla", "openpi_fakes:make_fake_vla"]
     process = subprocess.Popen(
-        [*command, "--port", str(port)], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+        [*command, "--port", str(port)],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        preexec_fn=_as_from_a_shell,
     )
     deadline = time.monotonic() + 30
     while not check_health(f"ws://127.0.0.1:{port}", timeout_s=0.5):
