@@ -49,8 +49,8 @@ class Condition:
 
 # Sized so that the built-in VLA keeps headroom that language can reach: at the first design (28°, a slate
 # table at contrast 0.22) it succeeded 19 % with the task instruction and 21 % with oracle subtasks, so
-# no instruction could help and the search had nothing to find; at 15° over a greyish checker it is 57 %
-# against 71 % with oracle subtasks (docs/tabletop.md, "Choosing the viewpoint condition").
+# no instruction could help and the search had nothing to find; at 15° over a greyish checker it is 61 %
+# against 77 % with oracle subtasks (docs/tabletop.md, "Choosing the viewpoint condition").
 _VIEW = {
     "camera_rotation_deg": 15.0,
     "camera_zoom": 0.92,
