@@ -197,12 +197,18 @@ def test_the_worker_cache_closes_what_it_evicts_least_recently_used_first() -> N
     partial = functools.partial
     executor._CACHE.clear()
     try:
-        made = [executor._cached(partial(_Closable, f"env{i}")) for i in range(executor._CACHE_LIMIT)]
-        executor._cached(partial(_Closable, "env0"))  # used again: now the most recent
-        extra = executor._cached(partial(_Closable, "new"))
-        assert made[1].closed  # the least recently used went, and was closed
+        shared = executor._cached(partial(_Closable, "shared vla"))  # not owned: may be held elsewhere
+        made = [
+            executor._cached(partial(_Closable, f"env{i}"), owned=True)
+            for i in range(executor._CACHE_LIMIT - 1)
+        ]
+        executor._cached(partial(_Closable, "env0"), owned=True)  # used again: now the most recent
+        executor._cached(partial(_Closable, "new"), owned=True)  # evicts the shared object, the oldest
+        assert not shared.closed  # evicted, but never closed: its owner may still use it
+        extra = executor._cached(partial(_Closable, "newer"), owned=True)  # evicts env1
+        assert made[1].closed  # the least recently used owned env went, and was closed
         assert not made[0].closed
-        assert executor._cached(partial(_Closable, "env0")) is made[0]
+        assert executor._cached(partial(_Closable, "env0"), owned=True) is made[0]
         assert not extra.closed
     finally:
         executor._CACHE.clear()

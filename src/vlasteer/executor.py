@@ -84,12 +84,17 @@ class Executor(Protocol):
 
 # -- the worker side -------------------------------------------------------------------------------
 
-_CACHE: dict[Any, tuple[Callable[[], Any], Any]] = {}
+_CACHE: dict[Any, tuple[Callable[[], Any], Any, bool]] = {}
 _CACHE_LIMIT = 8
 
 
-def _cached(factory: Callable[[], Any]) -> Any:
-    """The object ``factory`` built before in this process, or a new one (a VLA loads once per worker)."""
+def _cached(factory: Callable[[], Any], owned: bool = False) -> Any:
+    """The object ``factory`` built before in this process, or a new one (a VLA loads once per worker).
+
+    ``owned``: the factory builds a fresh object that only this cache holds (an env), so the cache closes it
+    when it evicts it. VLA factories may hand out a process-wide shared client (``phases.factories``), which
+    is never closed here.
+    """
     try:
         key: Any = pickle.dumps(factory)
     except Exception:  # an unpicklable factory (a lambda) can only run in-process: key it by identity
@@ -98,17 +103,19 @@ def _cached(factory: Callable[[], Any]) -> Any:
         _CACHE[key] = _CACHE.pop(key)  # most recently used last, so a job's env is never evicted by its VLA
     else:
         if len(_CACHE) >= _CACHE_LIMIT:
-            _, evicted = _CACHE.pop(next(iter(_CACHE)))
+            _, evicted, evicted_owned = _CACHE.pop(next(iter(_CACHE)))
             close = getattr(evicted, "close", None)
-            if callable(close):  # a LIBERO env holds MuJoCo simulators and a GL context until closed
+            if evicted_owned and callable(
+                close
+            ):  # a LIBERO env holds simulators and a GL context until closed
                 close()
-        _CACHE[key] = (factory, factory())
+        _CACHE[key] = (factory, factory(), owned)
     return _CACHE[key][1]
 
 
 def run_job(job: Job) -> list[EpisodeResult]:
     """Roll out one job in this process (what every backend's workers run)."""
-    env = _cached(job.env)
+    env = _cached(job.env, owned=True)
     vla = _cached(job.vla)
     # the driver draws the one progress bar (run_jobs); workers stay quiet
     config = dataclasses.replace(job.rollout, progress=False)
