@@ -97,12 +97,32 @@ def make_narrator(run: RunDir):
 def narrate(run: RunDir) -> dict:
     """D_exp episodes → ``NarratorEpisode``s (one frame per replan step) → narrator → ``D_nar.npz``."""
     from vlasteer.language_policy import LanguageDataset
-    from vlasteer.narrator import NarratorEpisode
 
     t0 = time.perf_counter()
     out = run.dataset("nar")
     jobs = exp_jobs(run)
     header(2, "narrate", f"{run.config.narrate.narrator} narrator over {len(jobs)} tasks' D_exp videos")
+    rows, info = narrate_jobs(run, jobs, what="D_exp")
+    LanguageDataset.from_rows(rows).save(out)
+    write_json(run.path("datasets", "narration.json"), info)
+    run.mark_finished("narrate", time.perf_counter() - t0, rows=len(rows), dataset=str(out))
+    print(
+        f"narrate: {len(rows)} rows from {info['narrated']}/{info['videos']} videos -> {out}",
+        file=sys.stderr,
+    )
+    return info
+
+
+def narrate_jobs(
+    run: RunDir, jobs: Sequence, *, what: str, first_episode: int = 0
+) -> tuple[list[dict], dict]:
+    """The stored episodes of ``jobs`` (recorded with ``record_steps``), narrated by the run's narrator into
+    D_nar rows (one per kept replan step, ``narrate.max_segment_frames`` per run of one label), and a summary.
+
+    ``what`` names the videos in errors; rows' ``episode`` ids start at ``first_episode``.
+    """
+    from vlasteer.narrator import NarratorEpisode
+
     store = run.store
     episodes, images = [], {}
     for job in jobs:
@@ -129,32 +149,30 @@ def narrate(run: RunDir) -> dict:
             images[row["key"]] = (agent[:n], wrist[:n])
     if not episodes:
         raise VlasteerError(
-            "D_exp has no recorded episodes to narrate; run `vlasteer narrate` after D_exp rollouts"
+            f"{what} has no recorded episodes to narrate; run `vlasteer narrate` after {what} rollouts"
         )
     result = make_narrator(run).narrate(episodes, progress=run.config.progress)
-    ids = {e.episode_id: i for i, e in enumerate(episodes)}
+    ids = {e.episode_id: first_episode + i for i, e in enumerate(episodes)}
     rows = []
     cap = run.config.narrate.max_segment_frames
     for n in result.narrations:
         agent, wrist = images[n.episode_id]
         for t in segment_frames(n.labels, cap):
-            label = n.labels[t]
             rows.append(
                 {
                     "agent_image": agent[t],
                     "wrist_image": wrist[t],
                     "task": n.instruction,
-                    "target": label,
+                    "target": n.labels[t],
                     "episode": ids[n.episode_id],
                     "step": t,
                 }
             )
     if not rows:
         raise VlasteerError(
-            f"the narrator labelled none of the {len(episodes)} D_exp videos; failures: "
+            f"the narrator labelled none of the {len(episodes)} {what} videos; failures: "
             f"{[f.error for f in result.failures[:3]]}"
         )
-    LanguageDataset.from_rows(rows).save(out)
     info = {
         "videos": len(episodes),
         "narrated": len(result.narrations),
@@ -162,13 +180,7 @@ def narrate(run: RunDir) -> dict:
         "failures": [f.__dict__ for f in result.failures],
         "decompositions": {k: list(v) for k, v in result.decompositions.items()},
     }
-    write_json(run.path("datasets", "narration.json"), info)
-    run.mark_finished("narrate", time.perf_counter() - t0, rows=len(rows), dataset=str(out))
-    print(
-        f"narrate: {len(rows)} rows from {len(result.narrations)}/{len(episodes)} videos -> {out}",
-        file=sys.stderr,
-    )
-    return info
+    return rows, info
 
 
 def segment_frames(labels: Sequence[str], cap: int) -> list[int]:

@@ -44,28 +44,47 @@ def ensure_base(run: RunDir):
 
 
 def run_sft(run: RunDir) -> dict:
-    """π^SFT on D_nar (G's ``train_lfp``), and the untuned LFP saved as π^Base."""
+    """π^SFT on D_nar (G's ``train_lfp``), then ``sft.onpolicy_rounds`` rounds of on-policy narration
+    (``phases/onpolicy.py``); the untuned LFP is saved as π^Base."""
     from vlasteer.language_policy import load_run_dataset
+    from vlasteer.phases.onpolicy import run_rounds
     from vlasteer.sft import train_lfp
 
     t0 = time.perf_counter()
     c = run.config
+    rounds = c.sft.onpolicy_rounds
     header(
-        3, "sft", f"narrated fine-tuning of the {c.sft.backend} LFP", train_steps=c.sft.train.max_steps or 0
+        3,
+        "sft",
+        f"narrated fine-tuning of the {c.sft.backend} LFP"
+        + (
+            f", then {rounds} on-policy narration round(s) of {c.sft.onpolicy_rollouts} rollouts/task"
+            if rounds
+            else ""
+        ),
+        train_steps=(c.sft.train.max_steps or 0) + rounds * (c.sft.onpolicy_train.max_steps or 0),
+        rollouts=rounds * c.sft.onpolicy_rollouts * len(c.exp.tasks),
     )
     require(run.dataset("nar"), "narrate")
     ensure_base(run)
-    summary = train_lfp(
-        load_run_dataset(run.root, "nar"),
-        run.checkpoint("sft"),
-        c.sft.train,
-        backend=c.sft.backend,
-        model=c.sft.model,
-        device=c.device,
-        progress=c.progress,
+
+    def train_round0(dataset, out):
+        return train_lfp(
+            dataset,
+            out,
+            c.sft.train,
+            backend=c.sft.backend,
+            model=c.sft.model,
+            device=c.device,
+            progress=c.progress,
+        )
+
+    history = run_rounds(run, load_run_dataset(run.root, "nar"), train_round0=train_round0)
+    last = history[-1]
+    run.mark_finished(
+        "sft", time.perf_counter() - t0, steps=last["steps"], final_loss=last["final_loss"], rounds=history
     )
-    run.mark_finished("sft", time.perf_counter() - t0, steps=summary.steps, final_loss=summary.final_loss)
-    return {"steps": summary.steps, "final_loss": summary.final_loss}
+    return {"steps": last["steps"], "final_loss": last["final_loss"], "rounds": history}
 
 
 def run_report(run: RunDir) -> str:

@@ -117,6 +117,22 @@ class SFTStageConfig:
     """qwen3vl only: checkpoint directory or hub id."""
     train: TrainConfig = field(default_factory=lambda: train_preset("builtin", "sft"))
     """Optimisation hyperparameters."""
+    onpolicy_rounds: int = 0
+    """Rounds of on-policy narration after training on D_nar (DAgger with the narrator as expert,
+    ``phases/onpolicy.py``): π^SFT drives the VLA, its videos are narrated, and π^SFT is fine-tuned on them.
+    0 is the paper's single pass. Each round costs ``onpolicy_rollouts`` x tasks recorded rollouts, their
+    narration and a fine-tune."""
+    onpolicy_rollouts: int = 16
+    """Closed-loop π^SFT rollouts per training task in each on-policy round."""
+    onpolicy_train: TrainConfig = field(
+        default_factory=lambda: replace(train_preset("builtin", "sft"), epochs=2, max_steps=200)
+    )
+    """Each round's fine-tune, from the previous round's π^SFT, on D_nar plus every round's rows."""
+
+    def __post_init__(self) -> None:
+        if self.onpolicy_rounds < 0:
+            raise ConfigError(f"sft.onpolicy_rounds must be >= 0, got {self.onpolicy_rounds}")
+        _positive(self, "onpolicy_rollouts")
 
 
 @dataclass(frozen=True)
@@ -239,6 +255,12 @@ class EvaluateConfig:
     """E5: fresh-seed open-loop rollouts of each variant's ℓ* (and of the base VLA) per (task, context)."""
     ablation_tasks: tuple[str, ...] = ()
     """E5: the training tasks searched in the static and phrase modes (empty: every training task)."""
+    ablation_distilled: bool = False
+    """E5: also distil the static and phrase variants' ℓ* into their own π^RFT, head and q̂ (RUN/ablation/)
+    and run each variant's calibrated policy closed loop (success, refusal %) on E5's tasks × conditions ×
+    perturbations, ablation_rollouts each. Costs per variant a D_RFT collection and fine-tune, a head fit and
+    a calibration on E5's tasks, plus the evaluation: +63 to +109 s on quick (2 shared CPU cores), so it is
+    on in the paper preset only (docs/pipeline.md)."""
     scaling_sizes: tuple[int, ...] = (10, 30, 50)
     """E3: successful rollouts per (task, context) that π^RFT_s and π^VLA-SFT_s fine-tune on (each at most
     rft.rollouts = K'; at K' the run's own π^RFT and π^VLA-SFT are reused). Empty: no E3."""
@@ -279,6 +301,11 @@ class EvaluateConfig:
             )
         for r in self.latency_regimes:
             check_name("evaluate.latency_regimes", r, ("free", "paced"))
+        if self.ablation_distilled and not self.ablation:
+            raise ConfigError(
+                "evaluate.ablation_distilled distils E5's searches, which run only with evaluate.ablation; "
+                "pass --evaluate.ablation too (or drop --evaluate.ablation-distilled)"
+            )
         if self.latency and not self.latency_regimes:
             raise ConfigError(
                 "evaluate.latency_regimes is empty; name free and/or paced, or pass --evaluate.no-latency"
@@ -449,7 +476,12 @@ def _quick() -> PipelineConfig:
         run=Path("runs/quick"),
         batch_size=32,
         exp=ExpConfig(tasks=tasks, rollouts=6),
-        sft=SFTStageConfig(train=replace(train_preset("builtin", "sft"), max_steps=40, checkpoint_every=20)),
+        sft=SFTStageConfig(
+            train=replace(train_preset("builtin", "sft"), max_steps=40, checkpoint_every=20),
+            onpolicy_rounds=1,
+            onpolicy_rollouts=2,
+            onpolicy_train=replace(train_preset("builtin", "sft"), max_steps=10, checkpoint_every=10),
+        ),
         search=SearchConfig(
             candidates=3,
             arm=BestArmConfig(initial_rollouts=4, keep_top=2, extra_rollouts=4, base_rollouts=8),
@@ -493,7 +525,9 @@ def _demo() -> PipelineConfig:
         run=Path("runs/demo"),
         batch_size=64,
         exp=ExpConfig(rollouts=16),
-        sft=SFTStageConfig(train=replace(train_preset("builtin", "sft"), max_steps=250)),
+        # two on-policy narration rounds: π^SFT's closed-loop label accuracy on CubeSort 0.47 -> 0.77 after one
+        # (docs/lfp.md, "On-policy narration")
+        sft=SFTStageConfig(train=replace(train_preset("builtin", "sft"), max_steps=250), onpolicy_rounds=2),
         search=SearchConfig(
             candidates=6,
             arm=BestArmConfig(initial_rollouts=8, keep_top=3, extra_rollouts=12, base_rollouts=24),
@@ -524,7 +558,11 @@ def _demo() -> PipelineConfig:
 
 
 def _paper() -> PipelineConfig:
-    return PipelineConfig(run=Path("runs/paper"), batch_size=128, evaluate=EvaluateConfig(ablation=True))
+    return PipelineConfig(
+        run=Path("runs/paper"),
+        batch_size=128,
+        evaluate=EvaluateConfig(ablation=True, ablation_distilled=True),
+    )
 
 
 def _libero_ood() -> PipelineConfig:
