@@ -24,7 +24,8 @@ def quick_run(tmp_path_factory: pytest.TempPathFactory) -> dict:
 
     torch.set_num_threads(1)
     run = tmp_path_factory.mktemp("quick") / "run"
-    args = ["--preset", "quick", "--run", str(run), "--no-progress"]
+    # E5 distilled is on in the paper preset only; here it runs on quick sizes, stopped and resumed too
+    args = ["--preset", "quick", "--run", str(run), "--no-progress", "--evaluate.ablation-distilled"]
     assert pipeline_main([*args, "--stop-after", "sft"]) == 0
     first = json.loads((run / "stages.json").read_text())
     keys_after_sft = _store_keys(run)
@@ -138,6 +139,23 @@ def test_e5_replays_every_search_variant(quick_run: dict) -> None:
     cells = data.ablation(exp)
     assert set(cells) == {"open_loop", "phrase", "trajectory"}
     assert len({c.n for c in cells.values()}) == 1  # the same fresh seeds for every variant
+
+
+def test_e5_distils_every_variant_into_its_own_calibrated_policy(quick_run: dict) -> None:
+    from vlasteer.report import data
+
+    run: Path = quick_run["run"]
+    exp = load_experiments(run)["E5"]
+    assert data.ablation_kind(exp) == "distilled"
+    d = exp.series["distilled"]
+    distilled = set(d["success"])
+    assert "trajectory" in distilled  # the run's own π^RFT, head and q̂
+    assert distilled | set(d["not_distilled"]) == {"open_loop", "phrase", "trajectory"}
+    for name in distilled - {"trajectory"}:
+        assert (run / "ablation" / name / "checkpoints" / "rft" / "lfp.json").is_file()
+        assert (run / "ablation" / name / "threshold.json").is_file()
+    assert set(data.ablation_refusal(exp)) == distilled
+    assert exp.tables[0].title.startswith("Search ablations, distilled")
 
 
 def test_e6_times_vla_only_sync_and_async_in_both_regimes(quick_run: dict) -> None:

@@ -36,9 +36,18 @@ from vlasteer.phases.rundir import stage_seed
 
 
 def paired_delta(
-    run: RunDir, stage: str, combos: Sequence[tuple[str, str, str]], n: int, prefix: str
+    run: RunDir,
+    stage: str,
+    combos: Sequence[tuple[str, str, str]],
+    n: int,
+    prefix: str,
+    steered_prefix: str | None = None,
 ) -> list[dict]:
-    """Per (condition, perturbation, task): n π^RFT closed-loop rollouts against n independent base rollouts."""
+    """Per (condition, perturbation, task): n π^RFT closed-loop rollouts against n independent base rollouts.
+
+    Store jobs are named ``prefix/...``; ``steered_prefix`` (default ``prefix``) names the steered arm's
+    alone, so a run with another π^RFT (E5's distilled variants) shares the base rollouts but not these.
+    """
     from vlasteer.executor import Job
     from vlasteer.language_sources import TaskInstruction
     from vlasteer.phases.factories import closed_loop
@@ -50,13 +59,13 @@ def paired_delta(
     rollout = RolloutConfig(progress=False, rng_seed=c.seed)
     jobs = []
     for cond, pert, task in combos:
-        for arm, source, offset in (
-            ("steered", partial(closed_loop, rft, c.device), 0),
-            ("base", TaskInstruction, BASE_OFFSET),
+        for arm, source, offset, job_prefix in (
+            ("steered", partial(closed_loop, rft, c.device), 0, steered_prefix or prefix),
+            ("base", TaskInstruction, BASE_OFFSET, prefix),
         ):
             jobs.append(
                 Job(
-                    name=f"{prefix}/{cond}/{pert}/{task}/{arm}",
+                    name=f"{job_prefix}/{cond}/{pert}/{task}/{arm}",
                     env=run.env_factory(),
                     vla=run.vla_factory(),
                     source=source,
@@ -88,7 +97,8 @@ def paired_delta(
     return out
 
 
-def run_calibrate(run: RunDir) -> dict:
+def run_calibrate(run: RunDir, steered_prefix: str = "calibrate") -> dict:
+    """D_cal and q̂ at ``calibrate.alpha``; ``steered_prefix`` names the steered arm's store jobs."""
     from vlasteer.calibration import CalibrationWarning
     from vlasteer.calibration import conformal_threshold
 
@@ -102,7 +112,7 @@ def run_calibrate(run: RunDir) -> dict:
         f"D_cal: {len(combos)} held-out combinations x N_cal={cal.rollouts} (steered + base)",
         rollouts=2 * len(combos) * cal.rollouts,
     )
-    per_combo = paired_delta(run, "calibrate", combos, cal.rollouts, "calibrate")
+    per_combo = paired_delta(run, "calibrate", combos, cal.rollouts, "calibrate", steered_prefix)
     rows = []
     for combo in per_combo:
         if not np.isfinite(combo["delta_hat"]):

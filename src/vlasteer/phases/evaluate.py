@@ -14,7 +14,9 @@ ID and OOD are relative to the LFP's training scene (``exp.condition``), as in t
 Written to ``RUN/metrics/`` (``vlasteer.results.Experiment``; the series keys are in docs/pipeline.md):
 E1 success by condition, perturbation and task; E2 Compose; E3 data scaling (``phases/scaling.py``, when
 ``evaluate.scaling_sizes`` is set); E4 refusal (NR/RFT/CP success, confusion matrices, the α sweep over
-random calibration/test splits, success against FPR); E5 the search ablation (``evaluate.ablation``); E6
+random calibration/test splits, success against FPR); E5 the search ablation (``evaluate.ablation``;
+each variant distilled into its own calibrated policy with ``evaluate.ablation_distilled``,
+``phases/ablation.py``); E6
 latency of the VLA alone and steered by the run's π^RFT, sync and async (``vlasteer.latency``,
 ``evaluate.latency``); E7 mean length of successful episodes; E8 search efficiency (this run's search plus
 the synthetic benchmark if present). E1, E2, E4 and E7 are written first, so a later failure keeps them.
@@ -497,7 +499,8 @@ def ablation_tasks(run: RunDir) -> list[str]:
 
 
 def experiment_e5(run: RunDir) -> Experiment:
-    """The search ablation: search in each mode, then replay each mode's ℓ* on fresh seeds against the VLA."""
+    """The search ablation: search in each mode, replay each mode's ℓ* on fresh seeds against the VLA, and
+    (``evaluate.ablation_distilled``) distil each mode into its own calibrated policy, run closed loop."""
     from vlasteer.executor import Job
     from vlasteer.language_sources import OpenLoopSequence
     from vlasteer.language_sources import TaskInstruction
@@ -508,9 +511,11 @@ def experiment_e5(run: RunDir) -> Experiment:
     from vlasteer.phases.search import variant
     from vlasteer.rollout import RolloutConfig
 
+    t0 = time.perf_counter()
     c, e = run.config, run.config.evaluate
     tasks = ablation_tasks(run)
     best: dict[str, dict[tuple[str, str], list[str]]] = {}
+    summaries: dict[str, dict] = {}
     for name, mode in VARIANTS.items():
         other = variant(run, mode)
         if mode != c.search.mode:  # the ablation searches cover only E5's tasks
@@ -521,7 +526,10 @@ def experiment_e5(run: RunDir) -> Experiment:
         found = {(s["task"], s["context"]) for s in summary["searches"]} if summary else set()
         if not {(t, ctx) for t in tasks for ctx in c.search.contexts} <= found:
             summary = run_search(other)  # resumes each (task, context) from its saved search state
+        summaries[name] = summary
         best[name] = {(s["task"], s["context"]): s["best_sequence"] for s in summary["searches"]}
+    seconds = {"search": round(time.perf_counter() - t0, 1)}
+    t1 = time.perf_counter()
     first = stage_seed("evaluate", c.seed) + 20_000
     rollout = RolloutConfig(progress=False, rng_seed=c.seed)
     plan = []
@@ -544,6 +552,7 @@ def experiment_e5(run: RunDir) -> Experiment:
                 plan.append(((name, task, context), job))
     results = run.run_jobs([job for _, job in plan])
     by = {key: rs for (key, _), rs in zip(plan, results, strict=True)}
+    seconds["replay"] = round(time.perf_counter() - t1, 1)
     names = ["vla", *VARIANTS]
     label = {
         "vla": "VLA (task instruction)",
@@ -556,24 +565,92 @@ def experiment_e5(run: RunDir) -> Experiment:
     per_task = tuple(
         (f"{t} @ {ctx}", *[_cell(by[(n, t, ctx)]) for n in names]) for t in tasks for ctx in c.search.contexts
     )
+    tables = [
+        Table("Success of each search space's ℓ* (fresh seeds, pooled)", ("variant", "success"), rows),
+        Table("Per (task, context)", ("(task, context)", *[label[n] for n in names]), per_task),
+    ]
+    series: dict[str, Any] = {"success": {n: pooled[n] for n in VARIANTS}, "vla": pooled["vla"]}
+    notes = [
+        f"Replay: each variant is searched with the same allocation ({c.search.arm.method}) over "
+        f"{c.search.candidates} rewrites; its ℓ* is then replayed open-loop by replan step on "
+        f"{e.ablation_rollouts} fresh seeds per (task, context), the same seeds for every variant; tasks: "
+        f"{', '.join(tasks)}"
+        + ("" if tuple(tasks) == tuple(c.exp.tasks) else " (evaluate.ablation_tasks)")
+        + ".",
+    ]
+    if e.ablation_distilled:
+        from vlasteer.phases.ablation import run_distilled
+
+        d = run_distilled(run, summaries, VARIANTS, tasks)
+        tables.insert(0, _distilled_table(d))
+        series["distilled"] = d
+        seconds.update({f"distilled_{k}": v for k, v in d["seconds"].items() if not isinstance(v, dict)})
+        notes.insert(0, _distilled_note(run, d))
+        notes += [f"{n} was not distilled: {why}" for n, why in d["not_distilled"].items()]
+        notes += [
+            f"{n}'s calibration warning: {t['threshold']['warning']}"
+            for n, t in d["training"].items()
+            if (t.get("threshold") or {}).get("warning")
+        ]
+    else:
+        notes.append(
+            "Only the replay was run (evaluate.ablation_distilled is off): the selected sequences are compared "
+            "directly, which isolates the search space but not the distillation the paper's table includes."
+        )
+    seconds["total"] = round(time.perf_counter() - t0, 1)
+    series["seconds"] = seconds
     return Experiment(
         "E5",
         "Search ablation: static rewrite, phrase-level and trajectory-level language",
-        tables=(
-            Table("Success of each search space's ℓ* (fresh seeds, pooled)", ("variant", "success"), rows),
-            Table("Per (task, context)", ("(task, context)", *[label[n] for n in names]), per_task),
-        ),
-        series={"success": {n: pooled[n] for n in VARIANTS}, "vla": pooled["vla"]},
-        notes=(
-            f"Each variant is searched with the same allocation ({c.search.arm.method}) over {c.search.candidates} "
-            "rewrites; its ℓ* is then replayed open-loop by replan step on "
-            f"{e.ablation_rollouts} fresh seeds per (task, context), the same seeds for every variant; tasks: "
-            f"{', '.join(tasks)}"
-            + ("" if tuple(tasks) == tuple(c.exp.tasks) else " (evaluate.ablation_tasks)")
-            + ".",
-            "The paper's ablation distils each variant into the LFP and runs it closed-loop; here the selected "
-            "sequences are compared directly, which isolates the search space but not the distillation.",
-        ),
+        tables=tuple(tables),
+        series=series,
+        notes=tuple(notes),
+    )
+
+
+DISTILLED_LABELS = {
+    "open_loop": "OL (static rewrite)",
+    "phrase": "Phrase (CL)",
+    "trajectory": "Traj. (CL)",
+}
+
+
+def _distilled_table(d: dict) -> Table:
+    """The paper's "search ablations" table: each variant's calibrated policy, success and refusal %."""
+    rows = [("VLA (task instruction)", d["vla"], "—")]
+    for name, text in DISTILLED_LABELS.items():
+        if name in d["success"]:
+            rows.append((text, d["success"][name], d["refusal"][name]))
+        else:
+            rows.append((text, "not distilled", "—"))
+    return Table(
+        "Search ablations, distilled: each variant's calibrated policy (CP), success and refusal (%)",
+        ("variant", "SR", "refusal"),
+        tuple(rows),
+        caption="OL: open loop (the LFP speaks at o_0 and holds it); CL: closed loop.",
+    )
+
+
+def _distilled_note(run: RunDir, d: dict) -> str:
+    c = run.config
+    combos = len(d["conditions"]) * len(d["perturbations"]) * len(d["tasks"])
+    trained = {n: t for n, t in d["training"].items() if not t.get("own") and "error" not in t}
+    detail = "; ".join(
+        f"{n}: {t['d_rft_rows']} D_RFT rows, {(t.get('train') or {}).get('steps', '?')} steps, "
+        f"q̂ = {t['threshold']['q_hat']}"
+        for n, t in trained.items()
+    )
+    return (
+        "Distilled (the paper's table): trajectory is the run's own π^RFT, head and q̂; phrase and the static "
+        f"rewrite are each distilled from their own search: D_RFT of K' = {c.rft.rollouts} successful ℓ* "
+        f"rollouts per (task, context), π^RFT fine-tuned from π^SFT with rft.train"
+        + (f" ({detail})" if detail else "")
+        + f", the head on that variant's D_Δ, q̂ at α = {c.calibrate.alpha} on the calibration grid restricted to E5's "
+        f"tasks (RUN/ablation/<variant>/). Each calibrated policy steers where ψ ≥ q̂, else gives the task "
+        f"instruction; refusal = episodes the gate refused. {d['rollouts']} rollouts per "
+        f"(variant, condition, perturbation, task) on the evaluate stage's seeds, pooled over {combos} "
+        f"combinations ({', '.join(d['conditions'])} × {', '.join(d['perturbations'])} × "
+        f"{', '.join(d['tasks'])}); success ± binomial s.e."
     )
 
 

@@ -40,8 +40,12 @@ def sequence_digest(sequence: list[str]) -> str:
     return hashlib.sha1("\n".join(sequence).encode()).hexdigest()[:10]
 
 
-def collect(run: RunDir) -> dict:
-    """Successful ℓ* rollouts per (task, context) → D_RFT rows; returns the collection summary."""
+def collect(run: RunDir, prefix: str = "rft") -> dict:
+    """Successful ℓ* rollouts per (task, context) → D_RFT rows; returns the collection summary.
+
+    ``prefix`` starts the store job names (E5's distilled variants use their own, so no variant reuses
+    another's rollouts).
+    """
     from vlasteer.executor import Job
     from vlasteer.language_policy import LanguageDataset
     from vlasteer.language_sources import OpenLoopSequence
@@ -63,7 +67,7 @@ def collect(run: RunDir) -> dict:
             jobs.append(
                 Job(
                     # ℓ*'s digest is in the name: a redone search that picks another ℓ* never reuses these
-                    name=f"rft/{task}/{context_id(context)}/{sequence_digest(st['seq'])}/round{r}",
+                    name=f"{prefix}/{task}/{context_id(context)}/{sequence_digest(st['seq'])}/round{r}",
                     env=run.env_factory(),
                     vla=run.vla_factory(),
                     source=partial(OpenLoopSequence, tuple(st["seq"])),
@@ -126,7 +130,8 @@ def collect(run: RunDir) -> dict:
     return info
 
 
-def run_rft(run: RunDir) -> dict:
+def run_rft(run: RunDir, prefix: str = "rft") -> dict:
+    """Collect D_RFT (store jobs named ``prefix/...``) and fine-tune π^RFT from the run's π^SFT."""
     from vlasteer.language_policy import load_run_dataset
     from vlasteer.sft import train_lfp
 
@@ -140,7 +145,7 @@ def run_rft(run: RunDir) -> dict:
         rollouts=pairs * c.rft.round_size * 2,
         train_steps=c.rft.train.max_steps or 0,
     )
-    info = collect(run)
+    info = collect(run, prefix)
     summary = train_lfp(
         load_run_dataset(run.root, "rft"),
         run.checkpoint("rft"),

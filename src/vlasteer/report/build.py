@@ -74,7 +74,9 @@ EXPERIMENTS: dict[str, tuple[str, str, str]] = {
         "Search ablations",
         "Table “search ablations”",
         "`vlasteer evaluate --run DIR --evaluate.ablation` (on in every preset): static-rewrite and "
-        "phrase-level searches beside the trajectory-level one, each ℓ* replayed on fresh seeds.",
+        "phrase-level searches beside the trajectory-level one, each ℓ* replayed on fresh seeds; with "
+        "`--evaluate.ablation-distilled` each variant is also distilled into its own π^RFT, head and q̂ "
+        "and its calibrated policy run closed loop (success and refusal %, the paper's table).",
     ),
     "E6": (
         "Inference latency",

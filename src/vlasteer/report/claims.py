@@ -281,15 +281,18 @@ def q3_ablation(exps: Mapping[str, Experiment], rival: str, statement: str, cid:
         evidence = "E5 was not run." if exp is None else _missing("E5", f"trajectory and {rival} success")
         return Claim(cid, "Q3", statement, NOT_MEASURED, evidence, BEATS_RULE, ("E5",))
     cmp = Comparison(cells["trajectory"], cells[rival])
-    return Claim(
-        cid,
-        "Q3",
-        statement,
-        HELD if cmp.beats() else NOT_HELD,
-        cmp.words(names["trajectory"], names[rival]),
-        BEATS_RULE,
-        ("E5",),
-    )
+    evidence = cmp.words(names["trajectory"], names[rival])
+    if data.ablation_kind(exp) == "distilled":
+        evidence += "; each variant distilled into its own calibrated policy (CP), closed loop"
+        refused = data.ablation_refusal(exp)
+        if "trajectory" in refused and rival in refused:
+            evidence += f"; refusal {pct(refused['trajectory'].mean)} vs {pct(refused[rival].mean)}"
+    else:
+        evidence += (
+            "; each variant's ℓ* replayed open-loop (not distilled: run with --evaluate.ablation-distilled "
+            "for the paper's calibrated closed-loop comparison)"
+        )
+    return Claim(cid, "Q3", statement, HELD if cmp.beats() else NOT_HELD, evidence, BEATS_RULE, ("E5",))
 
 
 def q3_length(exps: Mapping[str, Experiment]) -> Claim:

@@ -509,17 +509,34 @@ def target_alpha(exp: Experiment | None) -> float:
 # -- E5: search ablation ----------------------------------------------------------------------------------
 
 
+def _variant_cells(series: Any) -> dict[str, Cell]:
+    if not isinstance(series, Mapping):
+        return {}
+    return {
+        match(k, SEARCH_VARIANTS) or str(k): c for k, v in series.items() if (c := as_cell(v)) is not None
+    }
+
+
+def ablation_kind(exp: Experiment | None) -> str:
+    """E5's numbers: "distilled" (each variant's calibrated policy, closed loop: the paper's table),
+    "replay" (each variant's ℓ* replayed open-loop), or "" when neither is there."""
+    if exp is None:
+        return ""
+    distilled = exp.series.get("distilled")
+    if isinstance(distilled, Mapping) and _variant_cells(distilled.get("success")):
+        return "distilled"
+    return "replay" if ablation(exp) else ""
+
+
 def ablation(exp: Experiment | None) -> dict[str, Cell]:
-    """E5: variant (open_loop, phrase, trajectory) -> success Cell."""
+    """E5: variant (open_loop, phrase, trajectory) -> success Cell; the distilled numbers when present."""
     if exp is None:
         return {}
-    series = exp.series.get("success")
-    if isinstance(series, Mapping):
-        out = {
-            match(k, SEARCH_VARIANTS) or str(k): c for k, v in series.items() if (c := as_cell(v)) is not None
-        }
-        if out:
-            return out
+    distilled = exp.series.get("distilled")
+    if isinstance(distilled, Mapping) and (out := _variant_cells(distilled.get("success"))):
+        return out
+    if out := _variant_cells(exp.series.get("success")):
+        return out
     for table in exp.tables:
         out = {}
         for row in table.rows:
@@ -529,6 +546,16 @@ def ablation(exp: Experiment | None) -> dict[str, Cell]:
                 out[name] = cells[0]
         if out:
             return out
+    return {}
+
+
+def ablation_refusal(exp: Experiment | None) -> dict[str, Cell]:
+    """E5 distilled: variant -> fraction of episodes its gate refused ({} without the distilled run)."""
+    if exp is None:
+        return {}
+    distilled = exp.series.get("distilled")
+    if isinstance(distilled, Mapping):
+        return _variant_cells(distilled.get("refusal"))
     return {}
 
 
