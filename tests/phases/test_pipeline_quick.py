@@ -64,6 +64,7 @@ def test_every_stage_wrote_its_outputs(quick_run: dict) -> None:
         "datasets/D_nar.npz",
         "datasets/D_rft.npz",
         "datasets/D_delta.json",
+        "datasets/D_delta_rft.json",
         "datasets/D_cal.json",
         "checkpoints/base/lfp.json",
         "checkpoints/sft/lfp.json",
@@ -130,6 +131,34 @@ def test_e3_compares_rft_and_vla_sft_at_every_size_and_setting(quick_run: dict) 
     training = exp.series["training"]
     assert training["1"]["rft_steps"] <= training["3"]["rft_steps"]
     assert training["1"]["vla_sft_steps"] <= training["3"]["vla_sft_steps"]
+
+
+def test_the_head_learns_rft_s_own_measured_improvement(quick_run: dict) -> None:
+    import pandas as pd
+
+    from vlasteer.phases.onpolicy import lfp_digest
+
+    run: Path = quick_run["run"]
+    digest = lfp_digest(run / "checkpoints" / "rft")  # E5's distilled variants measure their own π^RFT
+    fit = json.loads((run / "head" / "fit.json").read_text())
+    assert fit["labels"] == "rft"  # the quick preset's head_labels.source
+    searched = json.loads((run / "datasets" / "D_delta.json").read_text())["rows"]
+    rows = json.loads((run / "datasets" / "D_delta_rft.json").read_text())["rows"]
+    assert fit["rows"] == len(rows)
+    contexts = {(r["task"], r["condition"], r["perturbation"]) for r in searched}
+    assert {(r["task"], r["condition"], r["perturbation"]) for r in rows} == contexts
+    parts = list((run / "store" / "episodes").glob("*.parquet"))
+    eps = pd.concat([pd.read_parquet(p) for p in parts])
+    for task, cond, pert in contexts:
+        mine = [r for r in rows if r["task"] == task]
+        assert len(mine) == 4  # head_labels.rollouts: one row per o_0 of π^RFT's rollouts
+        assert len({r["delta_hat"] for r in mine}) == 1
+        # the label is π^RFT's closed-loop success minus the task instruction's, on the stored episodes
+        steered = eps[eps["job"] == f"fit_head/{digest}/{cond}/{pert}/{task}/steered"]
+        base = eps[eps["job"] == f"fit_head/{cond}/{pert}/{task}/base"]
+        assert len(steered) == len(base) == 4
+        assert set(steered["seed"]) == {r["seed"] for r in mine}
+        assert mine[0]["delta_hat"] == pytest.approx(steered["success"].mean() - base["success"].mean())
 
 
 def test_e5_replays_every_search_variant(quick_run: dict) -> None:

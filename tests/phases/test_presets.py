@@ -17,6 +17,7 @@ from vlasteer.phases.benchmarks import LiberoEnvOptions
 from vlasteer.phases.presets import PRESETS
 from vlasteer.phases.presets import CalibrateConfig
 from vlasteer.phases.presets import ExpConfig
+from vlasteer.phases.presets import HeadLabelConfig
 from vlasteer.phases.presets import NarrateConfig
 from vlasteer.phases.presets import PipelineConfig
 from vlasteer.phases.presets import from_dict
@@ -44,6 +45,7 @@ def test_paper_preset_has_the_papers_sizes() -> None:
     assert p.calibrate.rollouts == 20
     assert p.calibrate.alpha == 0.1
     assert p.evaluate.rollouts == 50
+    assert p.head_labels.source == "search"  # the paper's D_Δ: the search's Δ̂ of ℓ*
 
 
 def test_a_stage_command_starts_from_the_runs_snapshot(tmp_path: Path) -> None:
@@ -65,6 +67,8 @@ def test_bad_values_name_the_field() -> None:
         PipelineConfig(exp=ExpConfig(condition="viewpiont"))
     with pytest.raises(ConfigError, match=r"calibrate\.alpha"):
         CalibrateConfig(alpha=1.5)
+    with pytest.raises(ConfigError, match=r"HeadLabelConfig\.rollouts"):
+        HeadLabelConfig(source="rft", rollouts=0)
     with pytest.raises(UnknownNameError):
         parse_context("viewpoint/sood9", "tabletop")
     assert parse_context("lighting", "tabletop") == ("lighting", "nominal")
@@ -194,10 +198,11 @@ def test_a_libero_snapshot_round_trips_without_importing_the_simulator(tmp_path:
 def test_stage_seed_blocks_never_overlap_each_other_or_the_vla_training_seeds() -> None:
     from vlasteer.vlas.builtin.train import TRAIN_SEED_SPACE
 
-    firsts = sorted(stage_seed(s, 0) for s in ("exp", "search", "rft", "calibrate", "evaluate"))
+    stages = ("exp", "search", "rft", "calibrate", "evaluate", "fit_head")
+    firsts = sorted(stage_seed(s, 0) for s in stages)
     assert firsts[0] >= TRAIN_SEED_SPACE
     assert all(b - a >= 100_000 for a, b in itertools.pairwise(firsts))
-    assert stage_seed("evaluate", 1) > stage_seed("evaluate", 0) + 500_000
+    assert min(stage_seed(s, 1) for s in stages) >= max(firsts) + 100_000
 
 
 def _plain(cfg: PipelineConfig) -> dict:

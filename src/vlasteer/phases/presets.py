@@ -184,6 +184,22 @@ class RFTStageConfig:
 
 
 @dataclass(frozen=True)
+class HeadLabelConfig:
+    """Where the improvement head's targets come from."""
+
+    source: Literal["search", "rft"] = "search"
+    """search: each (task, context)'s Δ̂ of ℓ* from the search (the paper's D_Δ); rft: π^RFT's own
+    closed-loop improvement there, measured after RFT (``phases/fit_head.py``). The gate decides whether
+    to let π^RFT steer, and π^RFT closed loop can gain or lose far more than ℓ* replayed did (docs/lfp.md,
+    "What the head should predict")."""
+    rollouts: int = 24
+    """rft only: π^RFT closed-loop and base rollouts per (task, context), on fresh seeds."""
+
+    def __post_init__(self) -> None:
+        _positive(self, "rollouts")
+
+
+@dataclass(frozen=True)
 class VLASFTConfig:
     """π^VLA-SFT: the built-in VLA fine-tuned by behaviour cloning on the successful rollouts in D_RFT."""
 
@@ -368,6 +384,8 @@ class PipelineConfig:
     """K' and RFT hyperparameters."""
     head: ImprovementHeadConfig = field(default_factory=ImprovementHeadConfig)
     """The improvement head (the paper's defaults)."""
+    head_labels: HeadLabelConfig = field(default_factory=HeadLabelConfig)
+    """The head's targets: the search's Δ̂ of ℓ* (the paper) or π^RFT's own measured improvement."""
     vla_sft: VLASFTConfig = field(default_factory=VLASFTConfig)
     """The VLA-SFT baseline."""
     calibrate: CalibrateConfig = field(default_factory=CalibrateConfig)
@@ -486,6 +504,7 @@ def _quick() -> PipelineConfig:
             candidates=3,
             arm=BestArmConfig(initial_rollouts=4, keep_top=2, extra_rollouts=4, base_rollouts=8),
         ),
+        head_labels=HeadLabelConfig(source="rft", rollouts=4),
         rft=RFTStageConfig(
             rollouts=3,
             round_size=8,
@@ -538,17 +557,20 @@ def _demo() -> PipelineConfig:
             max_rounds=3,
             train=replace(train_preset("builtin", "rft"), max_steps=80),
         ),
-        calibrate=CalibrateConfig(perturbations=("sood1", "sood2"), rollouts=6),
+        # the gate learns π^RFT's own improvement: with the search's Δ̂ of ℓ* it let π^RFT steer where it
+        # hurt (docs/lfp.md, "What the head should predict"); 48 + 48 rollouts per task, about 2 minutes
+        head_labels=HeadLabelConfig(source="rft", rollouts=48),
+        calibrate=CalibrateConfig(perturbations=("sood1", "sood2"), rollouts=5),
         evaluate=EvaluateConfig(
             methods=("vla", "vla_sft", "base", "sft", "rft", "cp", "nr"),
             conditions=("nominal", "viewpoint", "distractors", "viewpoint_distractors"),
             perturbations=("nominal", "sood3"),
             rollouts=4,
-            compose_rollouts=6,
-            # E3, E5, E6 sized to add about 3.5 minutes (docs/pipeline.md)
+            compose_rollouts=4,
+            # E3, E5, E6 sized to add about 3 minutes (docs/pipeline.md)
             ablation=True,
             ablation_tasks=("cube_sort", "marker_block"),
-            ablation_rollouts=6,
+            ablation_rollouts=4,
             scaling_sizes=(3, 10),
             scaling_rollouts=2,
             latency_episodes=4,

@@ -45,7 +45,7 @@ STAGES_FILE = "stages.json"
 
 # Episode seeds of each stage live in their own block above the VLA's training seeds, so no stage ever
 # rolls out an initial state that another stage (or the VLA's demonstrations) used.
-SEED_BLOCK = {"exp": 0, "search": 1, "rft": 2, "calibrate": 3, "evaluate": 4}
+SEED_BLOCK = {"exp": 0, "search": 1, "rft": 2, "calibrate": 3, "evaluate": 4, "fit_head": 5}
 BASE_OFFSET = 50_000
 """Base (task-instruction) rollouts of a Δ̂ estimate use seeds this far above the steered ones: independent."""
 
