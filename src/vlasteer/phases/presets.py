@@ -565,7 +565,7 @@ def _demo() -> PipelineConfig:
             methods=("vla", "vla_sft", "base", "sft", "rft", "cp", "nr"),
             conditions=("nominal", "viewpoint", "distractors", "viewpoint_distractors"),
             perturbations=("nominal", "sood3"),
-            rollouts=4,
+            rollouts=3,  # 4 took the demo to 20:56 with the head-label rollouts (README)
             compose_rollouts=4,
             # E3, E5, E6 sized to add about 3 minutes (docs/pipeline.md)
             ablation=True,
