@@ -8,8 +8,9 @@
   ``RUN/ablation/<variant>/`` (``search/results.json`` and ``datasets/D_delta.json`` from that variant's
   search, then ``checkpoints/rft``, ``datasets/D_rft.npz``, ``head/``, ``threshold.json``, ``stages.json``)
   and whose episode store, π^SFT and π^Base are the run's: ``rft.run_rft`` (D_RFT from successful ℓ*
-  rollouts, π^RFT from π^SFT with ``rft.train``), ``fit_head.run_fit_head`` (the variant's D_Δ, features
-  from its π^RFT) and ``calibrate.run_calibrate`` (the run's α and calibration grid on E5's tasks);
+  rollouts, π^RFT from π^SFT with ``rft.train``), ``fit_head.run_fit_head`` (the variant's D_Δ, or its
+  π^RFT's own improvement with ``head_labels.source = rft``; features from its π^RFT) and
+  ``calibrate.run_calibrate`` (the run's α and calibration grid on E5's tasks);
 - every variant's calibrated policy (steer when ψ ≥ q̂, else the task instruction) and the VLA run on the
   same seeds: E5's tasks × ``evaluate.conditions`` × ``evaluate.perturbations``, ``ablation_rollouts``
   each. Phrase and trajectory steer closed loop; the static variant's LFP speaks once, at o_0, and its
