@@ -20,6 +20,7 @@ from vlasteer.calibration import Threshold
 from vlasteer.environment import EpisodeSpec
 from vlasteer.errors import ConfigError
 from vlasteer.phases import ablation
+from vlasteer.phases.onpolicy import lfp_digest
 from vlasteer.phases.presets import PRESETS
 from vlasteer.phases.presets import EvaluateConfig
 from vlasteer.phases.rundir import RunDir
@@ -114,11 +115,14 @@ def test_a_variant_trains_in_its_own_folder_and_a_rerun_trains_nothing(tmp_path:
     assert all(j.startswith(f"{prefix}/rft/{TASK}/") for j in rft_jobs)
     assert not any(j.startswith("rft/") for j in jobs)  # the main run's RFT job names are never reused
     steered = {j for j in jobs if j.endswith("/steered")}
-    assert steered
-    assert all(j.startswith(f"{prefix}/calibrate/") for j in steered)
+    calibration = {j for j in steered if "/calibrate/" in j}
+    assert calibration
+    assert all(j.startswith(f"{prefix}/calibrate/") for j in calibration)
+    # the head's labels (quick: head_labels.source = rft) measure the variant's own π^RFT
+    assert steered - calibration == {f"fit_head/{lfp_digest(v.checkpoint('rft'))}/{CONTEXT}/{TASK}/steered"}
     # the base arm (task instruction) is the same rollout for every policy: shared with the main run's
     base = {j for j in jobs if j.endswith("/base")}
-    assert base == {f"calibrate/distractors/sood1/{TASK}/base"}
+    assert base == {f"calibrate/distractors/sood1/{TASK}/base", f"fit_head/{CONTEXT}/{TASK}/base"}
 
     # CI's D_cal is too small to ever steer (q̂ = +inf); a never-refusing q̂ lets the steered path run
     Threshold.fixed(-math.inf).save(v.threshold_path)
