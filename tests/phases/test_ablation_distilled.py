@@ -20,10 +20,10 @@ from vlasteer.calibration import Threshold
 from vlasteer.environment import EpisodeSpec
 from vlasteer.errors import ConfigError
 from vlasteer.phases import ablation
-from vlasteer.phases.onpolicy import lfp_digest
 from vlasteer.phases.presets import PRESETS
 from vlasteer.phases.presets import EvaluateConfig
 from vlasteer.phases.rundir import RunDir
+from vlasteer.phases.rundir import lfp_digest
 from vlasteer.results import Cell
 from vlasteer.results import Experiment
 from vlasteer.results import Table

@@ -38,8 +38,8 @@ def _tiny(run: Path, rounds: int):
 def test_rounds_narrate_the_lfps_own_rollouts_and_a_rerun_redoes_nothing(tmp_path: Path) -> None:
     from vlasteer.phases.narrate import collect_exp
     from vlasteer.phases.narrate import narrate
-    from vlasteer.phases.onpolicy import lfp_digest
     from vlasteer.phases.pipeline import run_sft
+    from vlasteer.phases.rundir import lfp_digest
     from vlasteer.phases.rundir import open_run
 
     run = open_run(_tiny(tmp_path / "run", rounds=2))

@@ -136,7 +136,7 @@ def test_e3_compares_rft_and_vla_sft_at_every_size_and_setting(quick_run: dict) 
 def test_the_head_learns_rft_s_own_measured_improvement(quick_run: dict) -> None:
     import pandas as pd
 
-    from vlasteer.phases.onpolicy import lfp_digest
+    from vlasteer.phases.rundir import lfp_digest
 
     run: Path = quick_run["run"]
     digest = lfp_digest(run / "checkpoints" / "rft")  # E5's distilled variants measure their own π^RFT

@@ -66,7 +66,7 @@ def specs_of(rows: Sequence[dict]) -> list[EpisodeSpec]:
 def rft_delta_rows(run: RunDir, rows: Sequence[dict]) -> list[dict]:
     """D_Δ relabelled: per (task, context) of ``rows``, π^RFT's closed-loop Δ̂ against the task instruction."""
     from vlasteer.phases.calibrate import paired_delta
-    from vlasteer.phases.onpolicy import lfp_digest
+    from vlasteer.phases.rundir import lfp_digest
 
     n = run.config.head_labels.rollouts
     combos = list(dict.fromkeys((r["condition"], r["perturbation"], r["task"]) for r in rows))

@@ -25,7 +25,6 @@ never reuses another LFP's rollouts.
 
 from __future__ import annotations
 
-import hashlib
 from functools import partial
 from pathlib import Path
 
@@ -33,6 +32,7 @@ import numpy as np
 
 from vlasteer.environment import EpisodeSpec
 from vlasteer.phases.rundir import RunDir
+from vlasteer.phases.rundir import lfp_digest
 from vlasteer.phases.rundir import stage_seed
 
 ROUND_SEEDS = 10_000
@@ -44,13 +44,6 @@ ROUND_EPISODES = 1_000_000
 def round_checkpoint(run: RunDir, r: int) -> Path:
     """Where round r's LFP goes: ``checkpoints/sft`` for the last round, ``checkpoints/sft_round{r}`` before."""
     return run.checkpoint("sft") if r == run.config.sft.onpolicy_rounds else run.checkpoint(f"sft_round{r}")
-
-
-def lfp_digest(path: Path) -> str:
-    """A short name for a trained LFP (its training summary: losses, steps), for store job names."""
-    summary = path / "train_summary.json"
-    data = summary.read_bytes() if summary.is_file() else (path / "lfp.json").read_bytes()
-    return hashlib.sha1(data).hexdigest()[:10]
 
 
 def round_jobs(run: RunDir, r: int, driver: Path) -> list:

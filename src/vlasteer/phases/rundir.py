@@ -50,6 +50,13 @@ BASE_OFFSET = 50_000
 """Base (task-instruction) rollouts of a Δ̂ estimate use seeds this far above the steered ones: independent."""
 
 
+def lfp_digest(path: Path) -> str:
+    """A short name for a trained LFP (its training summary: losses, steps), for store job names."""
+    summary = path / "train_summary.json"
+    data = summary.read_bytes() if summary.is_file() else (path / "lfp.json").read_bytes()
+    return hashlib.sha1(data).hexdigest()[:10]
+
+
 def stage_seed(stage: str, seed: int) -> int:
     """First episode seed of ``stage`` for the run seed ``seed``."""
     from vlasteer.vlas.builtin.train import TRAIN_SEED_SPACE
