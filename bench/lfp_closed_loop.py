@@ -52,9 +52,9 @@ def main(argv: list[str] | None = None) -> int:
     from vlasteer.envs.tabletop import TabletopEnv
     from vlasteer.envs.tabletop.tasks import TRAIN_TASKS
     from vlasteer.language_policy import load
-    from vlasteer.language_sources import ClosedLoopLFP
-    from vlasteer.language_sources import TaskInstruction
-    from vlasteer.rollout import run_episodes
+    from vlasteer.rollouts.language_sources import ClosedLoopLFP
+    from vlasteer.rollouts.language_sources import TaskInstruction
+    from vlasteer.rollouts.rollout import run_episodes
     from vlasteer.vlas.builtin.policy import load_builtin_vla
     from vlasteer.vlas.builtin.train import TRAIN_SEED_SPACE
 

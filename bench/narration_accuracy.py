@@ -23,8 +23,8 @@ from vlasteer.envs.tabletop import TRAIN_TASKS
 from vlasteer.envs.tabletop import TabletopConfig
 from vlasteer.envs.tabletop import TabletopEnv
 from vlasteer.language_policy import load
-from vlasteer.language_sources import ClosedLoopLFP
-from vlasteer.rollout import run_episodes
+from vlasteer.rollouts.language_sources import ClosedLoopLFP
+from vlasteer.rollouts.rollout import run_episodes
 from vlasteer.vlas.builtin import load_builtin_vla
 
 SEED0 = 600_000

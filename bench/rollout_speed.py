@@ -18,7 +18,7 @@ run itself: "in-call" share, and wall / in-call - 1, the engine's own bookkeepin
 
 Backends: ``real`` = the built-in tabletop with the built-in VLA (the shipped checkpoint, or the same
 network untrained when no checkpoint is there: the cost is the same); ``fake`` = the numpy fakes in
-``vlasteer.testing``; ``auto`` = real when importable.
+``vlasteer.testing.fakes``; ``auto`` = real when importable.
 """
 
 from __future__ import annotations
@@ -37,8 +37,8 @@ from vlasteer.config import parse
 from vlasteer.config import write_json
 from vlasteer.environment import EpisodeSpec
 from vlasteer.errors import ConfigError
-from vlasteer.language_sources import TaskInstruction
-from vlasteer.rollout import run_episodes
+from vlasteer.rollouts.language_sources import TaskInstruction
+from vlasteer.rollouts.rollout import run_episodes
 
 
 @dataclass(frozen=True)
@@ -50,7 +50,7 @@ class BenchConfig:
     min_episodes: int = 16
     """Fewest episodes per run (small B)."""
     backend: str = "auto"
-    """real (tabletop + built-in VLA), fake (vlasteer.testing), or auto (real when importable)."""
+    """real (tabletop + built-in VLA), fake (vlasteer.testing.fakes), or auto (real when importable)."""
     checkpoint: str | None = None
     """Built-in VLA checkpoint; None = the shipped one, or an untrained network of the same shape if it is missing."""
     max_steps: int | None = None
@@ -158,9 +158,9 @@ def make_backend(cfg: BenchConfig):
                 specs,
                 f"tabletop + {which}",
             )
-    from vlasteer.testing import PointReachEnv
-    from vlasteer.testing import PromptedPointVLA
-    from vlasteer.testing import point_specs
+    from vlasteer.testing.fakes import PointReachEnv
+    from vlasteer.testing.fakes import PromptedPointVLA
+    from vlasteer.testing.fakes import point_specs
 
     return (
         (lambda b: PointReachEnv(b, image_size=64)),

@@ -30,11 +30,11 @@ from dataclasses import replace
 import numpy as np
 from tqdm import tqdm
 
-from vlasteer.best_arm import BASE
-from vlasteer.best_arm import BestArmConfig
-from vlasteer.best_arm import make_search
 from vlasteer.config import parse
 from vlasteer.config import write_json
+from vlasteer.phases.best_arm import BASE
+from vlasteer.phases.best_arm import BestArmConfig
+from vlasteer.phases.best_arm import make_search
 
 SCENARIOS = {
     # candidates spread widely around the base rate: many clearly bad rewrites, a few good ones

@@ -61,13 +61,13 @@ from typing import Any
 
 import numpy as np
 
-from vlasteer.best_arm import BASE
-from vlasteer.best_arm import BestArmConfig
-from vlasteer.best_arm import make_search
 from vlasteer.config import parse
 from vlasteer.config import write_json
 from vlasteer.environment import EpisodeSpec
 from vlasteer.errors import VlasteerError
+from vlasteer.phases.best_arm import BASE
+from vlasteer.phases.best_arm import BestArmConfig
+from vlasteer.phases.best_arm import make_search
 
 E8_SEED_SPACE = 3_000_000_000
 """First episode seed of this bench: far above every pipeline stage's seeds and the VLA's training seeds."""
@@ -257,8 +257,8 @@ def oracle_seed_sequence(
 ) -> tuple[list[str], int]:
     """The prompts OracleSubtasks gave the VLA in the first successful closed-loop rollout among
     ``seeds``, and that rollout's seed."""
-    from vlasteer.language_sources import OracleSubtasks
-    from vlasteer.rollout import run_episodes
+    from vlasteer.rollouts.language_sources import OracleSubtasks
+    from vlasteer.rollouts.rollout import run_episodes
 
     specs = [EpisodeSpec(task, condition, int(s), perturbation) for s in seeds]
     results = run_episodes(env, vla, OracleSubtasks(), specs, rng_seed=rng_seed, progress=False)
@@ -327,9 +327,9 @@ def build_pools(
     """Roll out every (problem, arm, kind) group the cache lacks, in one batched run; each group is
     cached as soon as its last episode finishes, so a killed build resumes with the groups left.
     ``sizes``: episodes per arm for each kind ("pool", "truth"). Returns what was run and how fast."""
-    from vlasteer.language_sources import OpenLoopSequence
-    from vlasteer.language_sources import TaskInstruction
-    from vlasteer.rollout import run_episodes
+    from vlasteer.rollouts.language_sources import OpenLoopSequence
+    from vlasteer.rollouts.language_sources import TaskInstruction
+    from vlasteer.rollouts.rollout import run_episodes
 
     specs, sources, groups = [], [], []  # groups[g] = (key, n); per spec: its group and position
     owner: list[tuple[int, int]] = []

@@ -6,7 +6,7 @@ effect of LFP latency is visible and the language itself is the best a perfect L
 built-in LFP has no shipped checkpoint yet (``vlasteer sft`` trains one); ``--lfp DIR`` adds a sync and
 an async arm with a saved one (its real latency and language). ``--qwen-tiny`` adds a sync and an async
 arm with the Qwen3-VL LFP (``vlasteer.lfps.qwen3vl``) loaded from a tiny randomly initialised checkpoint
-(``vlasteer.testing_qwen.make_tiny_qwen3vl``): the real transformers generate and processor path, with
+(``vlasteer.testing.tiny_qwen.make_tiny_qwen3vl``): the real transformers generate and processor path, with
 language that means nothing, so those arms measure latency and rate, not steering quality.
 Every steered arm uses NR (always steer): the gate runs once per episode and is not what is measured.
 
@@ -30,16 +30,16 @@ import time
 from dataclasses import dataclass
 
 # the measuring core lives in the package (``vlasteer evaluate`` writes E6 with it); re-exported here
-from vlasteer.latency import REAL_LFP_LABELS  # noqa: F401
-from vlasteer.latency import OracleReplayLFP  # noqa: F401
-from vlasteer.latency import OracleView
-from vlasteer.latency import PacedVLA  # noqa: F401
-from vlasteer.latency import _real_lfp  # noqa: F401
-from vlasteer.latency import aggregate as _aggregate  # noqa: F401
-from vlasteer.latency import load_tiny_qwen_lfp
-from vlasteer.latency import markdown
-from vlasteer.latency import measure
-from vlasteer.latency import run_arm  # noqa: F401
+from vlasteer.deploy.latency import REAL_LFP_LABELS  # noqa: F401
+from vlasteer.deploy.latency import OracleReplayLFP  # noqa: F401
+from vlasteer.deploy.latency import OracleView
+from vlasteer.deploy.latency import PacedVLA  # noqa: F401
+from vlasteer.deploy.latency import _real_lfp  # noqa: F401
+from vlasteer.deploy.latency import aggregate as _aggregate  # noqa: F401
+from vlasteer.deploy.latency import markdown
+from vlasteer.deploy.latency import measure
+from vlasteer.deploy.latency import run_arm  # noqa: F401
+from vlasteer.testing.tiny_qwen import load_tiny_qwen_lfp
 
 
 @dataclass(frozen=True)
@@ -105,8 +105,8 @@ def main(argv: list[str] | None = None) -> int:
     from vlasteer.envs.tabletop import TRAIN_TASKS
     from vlasteer.envs.tabletop import TabletopConfig
     from vlasteer.envs.tabletop import TabletopEnv
-    from vlasteer.language_sources import TaskInstruction
-    from vlasteer.rollout import run_episodes
+    from vlasteer.rollouts.language_sources import TaskInstruction
+    from vlasteer.rollouts.rollout import run_episodes
     from vlasteer.vlas.builtin.policy import load_builtin_vla
     from vlasteer.vlas.builtin.train import TRAIN_SEED_SPACE
 

@@ -27,12 +27,12 @@ import numpy as np
 
 from vlasteer.config import write_json
 from vlasteer.environment import EpisodeSpec
-from vlasteer.executor import Job
 from vlasteer.phases.evaluate import source_factory
 from vlasteer.phases.presets import load_snapshot
 from vlasteer.phases.rundir import RunDir
 from vlasteer.phases.rundir import stage_seed
-from vlasteer.rollout import RolloutConfig
+from vlasteer.rollouts.executor import Job
+from vlasteer.rollouts.rollout import RolloutConfig
 
 SEED_OFFSET = 40_000
 

@@ -24,9 +24,9 @@ from vlasteer.envs.tabletop import TRAIN_TASKS
 from vlasteer.envs.tabletop import TabletopConfig
 from vlasteer.envs.tabletop import TabletopEnv
 from vlasteer.envs.tabletop import conditions
-from vlasteer.language_sources import OracleSubtasks
-from vlasteer.language_sources import TaskInstruction
-from vlasteer.rollout import run_episodes
+from vlasteer.rollouts.language_sources import OracleSubtasks
+from vlasteer.rollouts.language_sources import TaskInstruction
+from vlasteer.rollouts.rollout import run_episodes
 from vlasteer.vlas.builtin import load_builtin_vla
 
 FIRST_DESIGN = {"camera_rotation_deg": 28.0, "background": (120, 132, 150), "texture_contrast": 0.22}

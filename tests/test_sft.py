@@ -121,7 +121,7 @@ def test_rft_path_starts_from_the_sft_checkpoint(tmp_path, data_file):
 
 def test_debug_preset_with_the_qwen_backend(tmp_path, data_file):
     pytest.importorskip("peft")
-    from vlasteer.testing_qwen import make_tiny_qwen3vl
+    from vlasteer.testing.tiny_qwen import make_tiny_qwen3vl
 
     base = make_tiny_qwen3vl(tmp_path / "tiny-qwen3vl")
     out = tmp_path / "qwen_sft"

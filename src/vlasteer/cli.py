@@ -18,7 +18,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("vlasteer.demo", "run the method end to end on the built-in tabletop and write a report"),
     "render": ("vlasteer.render", "write a picture of every task and condition (--env tabletop|libero)"),
     "serve-vla": (
-        "vlasteer.serve_vla",
+        "vlasteer.deploy.serve_vla",
         "serve the built-in VLA (or any VLA) over the openpi websocket protocol",
     ),
     "train-vla": ("vlasteer.vlas.builtin.train", "behaviour-clone the built-in VLA on scripted-expert demos"),
@@ -27,7 +27,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "measure the built-in VLA per task under prompts and scenes",
     ),
     "sft": ("vlasteer.sft", "narrated fine-tuning: train the language feedback policy on D_nar"),
-    "proxy": ("vlasteer.proxy", "steering proxy between an openpi robot client and an openpi policy server"),
+    "proxy": (
+        "vlasteer.deploy.proxy",
+        "steering proxy between an openpi robot client and an openpi policy server",
+    ),
     "narrate": ("vlasteer.phases.narrate", "D_exp base-VLA rollouts, narrated into D_nar"),
     "search": ("vlasteer.phases.search", "interactive language search per (task, context): Δ̂ and ℓ*"),
     "rft": ("vlasteer.phases.rft", "rejection fine-tuning of the LFP on successful rollouts of ℓ*"),
@@ -39,7 +42,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     ),
     "pipeline": ("vlasteer.phases.pipeline", "run every stage in order, resumably"),
     "export-lerobot": (
-        "vlasteer.lerobot_export",
+        "vlasteer.rollouts.lerobot_export",
         "export successful stored episodes as a LeRobot v2.1 dataset",
     ),
     "report": ("vlasteer.report", "rebuild a run's report and claim verdicts from stored results"),

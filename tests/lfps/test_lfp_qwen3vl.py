@@ -1,6 +1,6 @@
 """The Qwen3-VL + LoRA LFP, offline, on a tiny random Qwen3-VL built from a config.
 
-The checkpoint is written by ``vlasteer.testing_qwen`` and loaded back through the real loading
+The checkpoint is written by ``vlasteer.testing.tiny_qwen`` and loaded back through the real loading
 code, exactly like a downloaded one. Images are 32 px (one language token each after 2 x 2 merging).
 """
 
@@ -26,7 +26,7 @@ pytest.importorskip("transformers")
 from vlasteer.lfps.qwen3vl import Qwen3VLLFP
 from vlasteer.lfps.qwen3vl import Qwen3VLLFPConfig
 from vlasteer.lfps.qwen3vl import build_processor
-from vlasteer.testing_qwen import make_tiny_qwen3vl
+from vlasteer.testing.tiny_qwen import make_tiny_qwen3vl
 
 TASKS = ("put the green cube in the blue basket", "close the microwave door")
 TARGETS = ("pick up the green cube", "close the microwave door")

@@ -120,12 +120,12 @@ def test_factory_builds_the_oracle_by_default():
 
 
 def test_narrates_rollout_engine_results_one_label_per_replan_step():
-    from vlasteer.language_sources import TaskInstruction
-    from vlasteer.rollout import run_episodes
-    from vlasteer.testing import POINT_TASKS
-    from vlasteer.testing import PointReachEnv
-    from vlasteer.testing import PromptedPointVLA
-    from vlasteer.testing import point_specs
+    from vlasteer.rollouts.language_sources import TaskInstruction
+    from vlasteer.rollouts.rollout import run_episodes
+    from vlasteer.testing.fakes import POINT_TASKS
+    from vlasteer.testing.fakes import PointReachEnv
+    from vlasteer.testing.fakes import PromptedPointVLA
+    from vlasteer.testing.fakes import point_specs
 
     results = run_episodes(
         PointReachEnv(3),

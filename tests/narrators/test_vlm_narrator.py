@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from vlasteer.chat.openai_chat import ChatConfig
 from vlasteer.narrator import NarrationResult
 from vlasteer.narrator import Narrator
 from vlasteer.narrator import NarratorEpisode
@@ -27,9 +28,8 @@ from vlasteer.narrators.vlm import parse_decomposition
 from vlasteer.narrators.vlm import parse_labels
 from vlasteer.narrators.vlm import sample_indices
 from vlasteer.narrators.vlm import spread_labels
-from vlasteer.openai_chat import ChatConfig
-from vlasteer.testing_openai import FakeChatServer
-from vlasteer.testing_openai import Reply
+from vlasteer.testing.openai_server import FakeChatServer
+from vlasteer.testing.openai_server import Reply
 
 SORT = ("pick up the green cube", "put the green cube in the blue basket")
 MUG = ("put the green cube in the blue mug", "put the blue mug in the orange basket")

@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from vlasteer.openai_chat import ChatConfig
+from vlasteer.chat.openai_chat import ChatConfig
 from vlasteer.perturber import Perturber
 from vlasteer.perturber import PerturberError
 from vlasteer.perturbers import PerturberConfig
@@ -16,8 +16,8 @@ from vlasteer.perturbers import make_perturber
 from vlasteer.perturbers.llm import LLMPerturber
 from vlasteer.perturbers.llm import LLMPerturberConfig
 from vlasteer.perturbers.llm import parse_rewrites
-from vlasteer.testing_openai import FakeChatServer
-from vlasteer.testing_openai import Reply
+from vlasteer.testing.openai_server import FakeChatServer
+from vlasteer.testing.openai_server import Reply
 
 TASK = "put the green cube in the blue basket"
 SEQ = ["pick up the green cube"] * 3 + ["put the green cube in the blue basket"] * 2

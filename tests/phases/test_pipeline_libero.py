@@ -5,7 +5,7 @@ Everything outside this process is played by a real server on 127.0.0.1:
 - the VLA: vlasteer's openpi ``PolicyServer`` serving a scripted-action VLA (7-d OSC_POSE chunks);
 - the narrator VLM and the perturber LLM: ``FakeChatServer``, answering the prompts it is sent
   (decomposition, per-frame labels, trajectory rewrites) by reading them;
-- the LFP: the tiny random Qwen3-VL checkpoint (``vlasteer.testing_qwen``) saved to a temporary folder.
+- the LFP: the tiny random Qwen3-VL checkpoint (``vlasteer.testing.tiny_qwen``) saved to a temporary folder.
 
 The ``libero-ood`` preset runs with every size overridden tiny (one training task, one or two rollouts
 per stage, 12-step episodes). A scripted VLA cannot solve a LIBERO task, and RFT needs successful
@@ -36,17 +36,17 @@ _MISSING = gl.libero_missing() or gl.gl_missing()
 if _MISSING:
     pytest.skip(f"LIBERO cannot run here: {_MISSING}", allow_module_level=True)
 
-from vlasteer.best_arm import BestArmConfig  # noqa: E402
+from vlasteer.envs.registry import LiberoEnvOptions  # noqa: E402
 from vlasteer.errors import VlasteerError  # noqa: E402
 from vlasteer.improvement_head import ImprovementHeadConfig  # noqa: E402
 from vlasteer.language_policy import train_preset  # noqa: E402
-from vlasteer.phases.benchmarks import LiberoEnvOptions  # noqa: E402
+from vlasteer.phases.best_arm import BestArmConfig  # noqa: E402
 from vlasteer.phases.presets import PRESETS  # noqa: E402
 from vlasteer.phases.presets import CalibrateConfig  # noqa: E402
 from vlasteer.phases.presets import ExpConfig  # noqa: E402
 from vlasteer.phases.presets import PipelineConfig  # noqa: E402
 from vlasteer.phases.presets import RFTStageConfig  # noqa: E402
-from vlasteer.testing_openai import FakeChatServer  # noqa: E402
+from vlasteer.testing.openai_server import FakeChatServer  # noqa: E402
 from vlasteer.vla import VLAMetadata  # noqa: E402
 
 ASSIST_AFTER = 2
@@ -195,7 +195,7 @@ def libero_run(tmp_path_factory: pytest.TempPathFactory) -> dict:
     from vlasteer.envs.libero import env as libero_env
     from vlasteer.phases.pipeline import run_pipeline
     from vlasteer.phases.rundir import open_run
-    from vlasteer.testing_qwen import make_tiny_qwen3vl
+    from vlasteer.testing.tiny_qwen import make_tiny_qwen3vl
     from vlasteer.vlas.openpi import PolicyServer
 
     torch.set_num_threads(1)
@@ -219,9 +219,9 @@ def libero_run(tmp_path_factory: pytest.TempPathFactory) -> dict:
 
 def _close_cached_envs() -> None:
     """Free the LIBERO simulators the executor and the o_0 renderer keep per process (150 MB each)."""
-    from vlasteer import executor
     from vlasteer.envs.libero.env import LiberoVecEnv
     from vlasteer.phases import factories
+    from vlasteer.rollouts import executor
 
     for cache, get in ((executor._CACHE, lambda v: v[1]), (factories._MODELS, lambda v: v)):
         for key, value in list(cache.items()):

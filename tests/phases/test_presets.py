@@ -10,10 +10,10 @@ from pathlib import Path
 import pytest
 
 from vlasteer.config import write_json
+from vlasteer.envs.registry import LiberoEnvOptions
 from vlasteer.envs.tabletop.tasks import get_task
 from vlasteer.errors import ConfigError
 from vlasteer.errors import UnknownNameError
-from vlasteer.phases.benchmarks import LiberoEnvOptions
 from vlasteer.phases.presets import PRESETS
 from vlasteer.phases.presets import CalibrateConfig
 from vlasteer.phases.presets import ExpConfig

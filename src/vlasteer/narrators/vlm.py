@@ -30,6 +30,14 @@ from typing import Any
 
 import numpy as np
 
+from vlasteer.chat.openai_chat import ChatClient
+from vlasteer.chat.openai_chat import ChatConfig
+from vlasteer.chat.openai_chat import ChatError
+from vlasteer.chat.openai_chat import Message
+from vlasteer.chat.openai_chat import assistant_message
+from vlasteer.chat.openai_chat import extract_json
+from vlasteer.chat.openai_chat import system_message
+from vlasteer.chat.openai_chat import user_message
 from vlasteer.errors import ConfigError
 from vlasteer.narrator import Narration
 from vlasteer.narrator import NarrationError
@@ -38,14 +46,6 @@ from vlasteer.narrator import NarrationResult
 from vlasteer.narrator import NarratorEpisode
 from vlasteer.narrator import check_unique_ids
 from vlasteer.narrator import most_frequent
-from vlasteer.openai_chat import ChatClient
-from vlasteer.openai_chat import ChatConfig
-from vlasteer.openai_chat import ChatError
-from vlasteer.openai_chat import Message
-from vlasteer.openai_chat import assistant_message
-from vlasteer.openai_chat import extract_json
-from vlasteer.openai_chat import system_message
-from vlasteer.openai_chat import user_message
 from vlasteer.prompts import load_prompt
 
 

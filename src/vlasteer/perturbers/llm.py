@@ -23,15 +23,15 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from dataclasses import field
 
+from vlasteer.chat.openai_chat import ChatClient
+from vlasteer.chat.openai_chat import ChatConfig
+from vlasteer.chat.openai_chat import ChatError
+from vlasteer.chat.openai_chat import Message
+from vlasteer.chat.openai_chat import assistant_message
+from vlasteer.chat.openai_chat import extract_json
+from vlasteer.chat.openai_chat import system_message
+from vlasteer.chat.openai_chat import user_message
 from vlasteer.errors import ConfigError
-from vlasteer.openai_chat import ChatClient
-from vlasteer.openai_chat import ChatConfig
-from vlasteer.openai_chat import ChatError
-from vlasteer.openai_chat import Message
-from vlasteer.openai_chat import assistant_message
-from vlasteer.openai_chat import extract_json
-from vlasteer.openai_chat import system_message
-from vlasteer.openai_chat import user_message
 from vlasteer.perturber import LanguageSequence
 from vlasteer.perturber import PerturberError
 from vlasteer.perturber import check_request

@@ -39,12 +39,12 @@ from typing import Any
 from vlasteer.config import write_json
 from vlasteer.environment import EpisodeSpec
 from vlasteer.errors import VlasteerError
-from vlasteer.language_sources import ClosedLoopLFP
-from vlasteer.language_sources import rows
 from vlasteer.phases.rundir import RunDir
 from vlasteer.phases.rundir import require
 from vlasteer.phases.rundir import stage_seed
 from vlasteer.results import Cell
+from vlasteer.rollouts.language_sources import ClosedLoopLFP
+from vlasteer.rollouts.language_sources import rows
 
 MARKER = "variant.json"
 """``RUN/ablation/<variant>/variant.json``: which ℓ* the folder's models were trained on."""
@@ -86,8 +86,8 @@ def held_steered(lfp_path: str, head_path: str, threshold: str, device: str = "c
     """
     from vlasteer.calibration import ImprovementGate
     from vlasteer.calibration import load_threshold
-    from vlasteer.language_sources import Steered
     from vlasteer.phases import factories
+    from vlasteer.rollouts.language_sources import Steered
 
     stamps = tuple(
         str(Path(p).stat().st_mtime_ns) for p in (Path(lfp_path) / "lfp.json", head_path, threshold)
@@ -210,8 +210,8 @@ def distil(v: VariantRun) -> dict[str, float]:
 
 def sources(run: RunDir, variants: dict[str, VariantRun | None]) -> dict[str, tuple[str, Any]]:
     """variant -> (store job prefix, source factory) of each calibrated policy, and the VLA's."""
-    from vlasteer.language_sources import TaskInstruction
     from vlasteer.phases.factories import steered
+    from vlasteer.rollouts.language_sources import TaskInstruction
 
     d = run.config.device
     out: dict[str, tuple[str, Any]] = {"vla": ("eval/vla", TaskInstruction)}
@@ -241,8 +241,8 @@ def evaluate_distilled(
     The seeds and names of the VLA and trajectory (CP) jobs are the evaluate stage's, so the episodes it
     ran already come from the store.
     """
-    from vlasteer.executor import Job
-    from vlasteer.rollout import RolloutConfig
+    from vlasteer.rollouts.executor import Job
+    from vlasteer.rollouts.rollout import RolloutConfig
 
     c, e = run.config, run.config.evaluate
     first = stage_seed("evaluate", c.seed)

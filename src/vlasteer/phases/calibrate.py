@@ -48,10 +48,10 @@ def paired_delta(
     Store jobs are named ``prefix/...``; ``steered_prefix`` (default ``prefix``) names the steered arm's
     alone, so a run with another π^RFT (E5's distilled variants) shares the base rollouts but not these.
     """
-    from vlasteer.executor import Job
-    from vlasteer.language_sources import TaskInstruction
     from vlasteer.phases.factories import closed_loop
-    from vlasteer.rollout import RolloutConfig
+    from vlasteer.rollouts.executor import Job
+    from vlasteer.rollouts.language_sources import TaskInstruction
+    from vlasteer.rollouts.rollout import RolloutConfig
 
     c = run.config
     rft = str(require(run.checkpoint("rft"), "rft"))

@@ -17,7 +17,7 @@ E1 success by condition, perturbation and task; E2 Compose; E3 data scaling (``p
 random calibration/test splits, success against FPR); E5 the search ablation (``evaluate.ablation``;
 each variant distilled into its own calibrated policy with ``evaluate.ablation_distilled``,
 ``phases/ablation.py``); E6
-latency of the VLA alone and steered by the run's π^RFT, sync and async (``vlasteer.latency``,
+latency of the VLA alone and steered by the run's π^RFT, sync and async (``vlasteer.deploy.latency``,
 ``evaluate.latency``); E7 mean length of successful episodes; E8 search efficiency (this run's search plus
 the synthetic benchmark if present). E1, E2, E4 and E7 are written first, so a later failure keeps them.
 """
@@ -80,9 +80,9 @@ def not_built(run: RunDir) -> dict[str, str]:
 
 
 def source_factory(run: RunDir, method: str):
-    from vlasteer.language_sources import TaskInstruction
     from vlasteer.phases.factories import closed_loop
     from vlasteer.phases.factories import steered
+    from vlasteer.rollouts.language_sources import TaskInstruction
 
     d = run.config.device
     if method in ("vla", "vla_sft"):
@@ -113,8 +113,8 @@ def _combos(run: RunDir) -> tuple[list[tuple[str, str, str]], list[tuple[str, st
 
 def rollouts(run: RunDir) -> dict[tuple[str, str, str, str], list[Any]]:
     """(method, condition, perturbation, task) -> results, for every method and combination (stored)."""
-    from vlasteer.executor import Job
-    from vlasteer.rollout import RolloutConfig
+    from vlasteer.rollouts.executor import Job
+    from vlasteer.rollouts.rollout import RolloutConfig
 
     c, e = run.config, run.config.evaluate
     first = stage_seed("evaluate", c.seed)
@@ -501,15 +501,15 @@ def ablation_tasks(run: RunDir) -> list[str]:
 def experiment_e5(run: RunDir) -> Experiment:
     """The search ablation: search in each mode, replay each mode's ℓ* on fresh seeds against the VLA, and
     (``evaluate.ablation_distilled``) distil each mode into its own calibrated policy, run closed loop."""
-    from vlasteer.executor import Job
-    from vlasteer.language_sources import OpenLoopSequence
-    from vlasteer.language_sources import TaskInstruction
     from vlasteer.phases.presets import parse_context
     from vlasteer.phases.search import context_id
     from vlasteer.phases.search import results_path
     from vlasteer.phases.search import run_search
     from vlasteer.phases.search import variant
-    from vlasteer.rollout import RolloutConfig
+    from vlasteer.rollouts.executor import Job
+    from vlasteer.rollouts.language_sources import OpenLoopSequence
+    from vlasteer.rollouts.language_sources import TaskInstruction
+    from vlasteer.rollouts.rollout import RolloutConfig
 
     t0 = time.perf_counter()
     c, e = run.config, run.config.evaluate
@@ -659,13 +659,13 @@ E6_CONFIGS = {"vla_only": "VLA only", "sync": "steered sync", "async": "steered 
 
 def experiment_e6(run: RunDir) -> Experiment:
     """Latency per replan step and success: the VLA alone, and steered by the run's π^RFT (sync, async)."""
+    from vlasteer.deploy.latency import measure
+    from vlasteer.deploy.steer import SteerConfig
+    from vlasteer.deploy.steer import make_gate
     from vlasteer.envs.tabletop import CONTROL_HZ
-    from vlasteer.language_sources import TaskInstruction
-    from vlasteer.latency import measure
     from vlasteer.phases import factories
-    from vlasteer.rollout import run_episodes
-    from vlasteer.steer import SteerConfig
-    from vlasteer.steer import make_gate
+    from vlasteer.rollouts.language_sources import TaskInstruction
+    from vlasteer.rollouts.rollout import run_episodes
 
     c, e = run.config, run.config.evaluate
     tasks = c.exp.tasks
@@ -786,7 +786,7 @@ def experiment_e6(run: RunDir) -> Experiment:
         f"{c.exp.condition!r} (the LFP's training scene), instruction {e.latency_perturbation!r}; one batch of "
         f"{env.num_envs} environments, so one replan round is one batched VLA (and LFP) call.",
         "Steered configs run the run's π^RFT with its improvement head as an NR gate (ψ computed at o_0, every "
-        "episode steers), so the LFP is on every replan step: sync waits for ℓ_t, async (vlasteer.steer.AsyncLFP) "
+        "episode steers), so the LFP is on every replan step: sync waits for ℓ_t, async (vlasteer.deploy.steer.AsyncLFP) "
         "never waits (its generate time is 'off path'; staleness = replan steps between the observation an ℓ "
         "was computed from and its use).",
         "total ms = wall time per replan round, everything included (VLA, LFP on the path, environment, clock "

@@ -39,7 +39,7 @@ def openpi_vla(env: str, url: str, api_key: str = "", timeout_s: float = 30.0, c
 
     One client per process and server: its connection pool is shared by every job of the worker.
     """
-    from vlasteer.phases.benchmarks import get_benchmark
+    from vlasteer.envs.registry import get_benchmark
     from vlasteer.vlas.openpi import OpenPIClientConfig
     from vlasteer.vlas.openpi import OpenPIVLA
 
@@ -80,7 +80,7 @@ def closed_loop(lfp_path: str, device: str = "cpu"):
     LFP calls per source object, so sharing it lets every job of a unit share one ``generate`` call.
     Sources keep state per env slot only, which ``reset`` overwrites.
     """
-    from vlasteer.language_sources import ClosedLoopLFP
+    from vlasteer.rollouts.language_sources import ClosedLoopLFP
 
     p = Path(lfp_path)
     return _cached(("closed_loop", str(p), device, _stamp(p)), lambda: ClosedLoopLFP(lfp(lfp_path, device)))
@@ -95,7 +95,7 @@ def steered(lfp_path: str, head_path: str, threshold: float | str, device: str =
     from vlasteer.calibration import ImprovementGate
     from vlasteer.calibration import Threshold
     from vlasteer.calibration import load_threshold
-    from vlasteer.language_sources import Steered
+    from vlasteer.rollouts.language_sources import Steered
 
     def build():
         policy = lfp(lfp_path, device)

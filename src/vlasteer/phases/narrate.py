@@ -30,9 +30,9 @@ from vlasteer.phases.rundir import stage_seed
 
 
 def exp_jobs(run: RunDir) -> list:
-    from vlasteer.executor import Job
-    from vlasteer.language_sources import TaskInstruction
-    from vlasteer.rollout import RolloutConfig
+    from vlasteer.rollouts.executor import Job
+    from vlasteer.rollouts.language_sources import TaskInstruction
+    from vlasteer.rollouts.rollout import RolloutConfig
 
     c = run.config
     first = stage_seed("exp", c.seed)
@@ -87,9 +87,9 @@ def make_narrator(run: RunDir):
         from vlasteer.narrators.oracle import OracleNarrator
 
         return OracleNarrator()
+    from vlasteer.chat.openai_chat import ChatConfig
     from vlasteer.narrators.vlm import VLMNarrator
     from vlasteer.narrators.vlm import VLMNarratorConfig
-    from vlasteer.openai_chat import ChatConfig
 
     return VLMNarrator(VLMNarratorConfig(chat=ChatConfig(base_url=c.endpoint, model=c.model)))
 

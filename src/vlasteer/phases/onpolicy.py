@@ -48,9 +48,9 @@ def round_checkpoint(run: RunDir, r: int) -> Path:
 
 def round_jobs(run: RunDir, r: int, driver: Path) -> list:
     """Round r's closed-loop rollouts of the LFP at ``driver`` (π^SFT_{r-1}), one job per training task."""
-    from vlasteer.executor import Job
     from vlasteer.phases.factories import closed_loop
-    from vlasteer.rollout import RolloutConfig
+    from vlasteer.rollouts.executor import Job
+    from vlasteer.rollouts.rollout import RolloutConfig
 
     c = run.config
     first = stage_seed("exp", c.seed) + r * ROUND_SEEDS

@@ -30,7 +30,9 @@ from pathlib import Path
 from typing import Any
 from typing import Literal
 
-from vlasteer.best_arm import BestArmConfig
+from vlasteer.envs.registry import BENCHMARKS
+from vlasteer.envs.registry import LiberoEnvOptions
+from vlasteer.envs.registry import get_benchmark
 from vlasteer.envs.tabletop.conditions import CONDITIONS
 from vlasteer.envs.tabletop.tasks import COMPOSE_TASKS
 from vlasteer.envs.tabletop.tasks import PERTURBATIONS
@@ -41,9 +43,7 @@ from vlasteer.errors import check_name
 from vlasteer.improvement_head import ImprovementHeadConfig
 from vlasteer.language_policy import TrainConfig
 from vlasteer.language_policy import train_preset
-from vlasteer.phases.benchmarks import BENCHMARKS
-from vlasteer.phases.benchmarks import LiberoEnvOptions
-from vlasteer.phases.benchmarks import get_benchmark
+from vlasteer.phases.best_arm import BestArmConfig
 
 METHODS = ("vla", "vla_sft", "base", "sft", "rft", "cp", "nr")
 """Evaluated methods: π^VLA, π^VLA-SFT, π^Base (untuned LFP), π^SFT, π^RFT (ψ ≥ 0), π^CP (ψ ≥ q̂), π^NR."""

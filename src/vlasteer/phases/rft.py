@@ -46,10 +46,10 @@ def collect(run: RunDir, prefix: str = "rft") -> dict:
     ``prefix`` starts the store job names (E5's distilled variants use their own, so no variant reuses
     another's rollouts).
     """
-    from vlasteer.executor import Job
     from vlasteer.language_policy import LanguageDataset
-    from vlasteer.language_sources import OpenLoopSequence
-    from vlasteer.rollout import RolloutConfig
+    from vlasteer.rollouts.executor import Job
+    from vlasteer.rollouts.language_sources import OpenLoopSequence
+    from vlasteer.rollouts.rollout import RolloutConfig
 
     c = run.config
     results = json.loads(require(run.path("search", "results.json"), "search").read_text())

@@ -2,7 +2,7 @@
 
     RUN/config.json            the PipelineConfig snapshot (stage commands start from it)
     RUN/stages.json            which stages finished, when, how long they took, what they wrote
-    RUN/store/                 the episode store (vlasteer.store): every rollout of every stage
+    RUN/store/                 the episode store (vlasteer.rollouts.store): every rollout of every stage
     RUN/datasets/D_nar.npz     narrated dataset (language_policy.dataset_path)
     RUN/datasets/D_rft.npz     rejection fine-tuning dataset
     RUN/datasets/D_exp.json    which stored episodes make D_exp
@@ -100,7 +100,7 @@ class RunDir:
 
     @cached_property
     def store(self):
-        from vlasteer.store import EpisodeStore
+        from vlasteer.rollouts.store import EpisodeStore
 
         return EpisodeStore(self.path("store"))
 
@@ -152,7 +152,7 @@ class RunDir:
     # -- rollouts -----------------------------------------------------------------------------------
 
     def executor(self):
-        from vlasteer.executor import make_executor
+        from vlasteer.rollouts.executor import make_executor
 
         c = self.config
         if c.executor == "process":
@@ -164,7 +164,7 @@ class RunDir:
     @property
     def benchmark(self):
         """The run's ``phases.benchmarks.Benchmark`` (names, instructions, env factory)."""
-        from vlasteer.phases.benchmarks import get_benchmark
+        from vlasteer.envs.registry import get_benchmark
 
         return get_benchmark(self.config.env)
 
@@ -190,7 +190,7 @@ class RunDir:
 
     def run_jobs(self, jobs: Sequence[Any]) -> list[list[Any]]:
         """Run jobs through the configured executor, skipping and recording episodes in the store."""
-        from vlasteer.executor import run_jobs
+        from vlasteer.rollouts.executor import run_jobs
 
         if not jobs:
             return []

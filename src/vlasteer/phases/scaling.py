@@ -182,11 +182,11 @@ def train_vla_sft(run: RunDir, size: int) -> Path:
 
 def rollouts(run: RunDir) -> dict[tuple[str, int, str, str], list[Any]]:
     """(method, size, setting, task) -> results; identical specs for every method and size."""
-    from vlasteer.executor import Job
-    from vlasteer.language_sources import TaskInstruction
     from vlasteer.phases.factories import builtin_vla
     from vlasteer.phases.factories import closed_loop
-    from vlasteer.rollout import RolloutConfig
+    from vlasteer.rollouts.executor import Job
+    from vlasteer.rollouts.language_sources import TaskInstruction
+    from vlasteer.rollouts.rollout import RolloutConfig
 
     c, e = run.config, run.config.evaluate
     check_sizes(run)

@@ -32,12 +32,12 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
-from vlasteer.best_arm import BASE
-from vlasteer.best_arm import load_search
-from vlasteer.best_arm import make_search
 from vlasteer.config import write_json
 from vlasteer.environment import EpisodeSpec
 from vlasteer.errors import VlasteerError
+from vlasteer.phases.best_arm import BASE
+from vlasteer.phases.best_arm import load_search
+from vlasteer.phases.best_arm import make_search
 from vlasteer.phases.presets import parse_context
 from vlasteer.phases.rundir import BASE_OFFSET
 from vlasteer.phases.rundir import RunDir
@@ -61,7 +61,7 @@ def make_perturber(run: RunDir):
         from vlasteer.perturbers.grammar import GrammarPerturber
 
         return GrammarPerturber()
-    from vlasteer.openai_chat import ChatConfig
+    from vlasteer.chat.openai_chat import ChatConfig
     from vlasteer.perturbers.llm import LLMPerturber
     from vlasteer.perturbers.llm import LLMPerturberConfig
 
@@ -88,9 +88,9 @@ def seed_sequences(run: RunDir, pairs: list[tuple[str, str]]) -> dict[tuple[str,
     ``search.seed_rollouts`` rollouts on consecutive seeds; the first successful one (lowest seed) gives
     the sequence, or the first rollout when none succeeded. ``seed_rollouts = 1`` is the paper's rule.
     """
-    from vlasteer.executor import Job
     from vlasteer.phases.factories import closed_loop
-    from vlasteer.rollout import RolloutConfig
+    from vlasteer.rollouts.executor import Job
+    from vlasteer.rollouts.rollout import RolloutConfig
 
     c = run.config
     sft = str(require(run.checkpoint("sft"), "sft"))
@@ -169,10 +169,10 @@ def _candidates(
 def _pull_job(
     run: RunDir, prefix: str, task: str, context: str, arm: str, seqs: dict, first: int, count: int
 ):
-    from vlasteer.executor import Job
-    from vlasteer.language_sources import OpenLoopSequence
-    from vlasteer.language_sources import TaskInstruction
-    from vlasteer.rollout import RolloutConfig
+    from vlasteer.rollouts.executor import Job
+    from vlasteer.rollouts.language_sources import OpenLoopSequence
+    from vlasteer.rollouts.language_sources import TaskInstruction
+    from vlasteer.rollouts.rollout import RolloutConfig
 
     condition, perturbation = parse_context(context)
     base_seed = stage_seed("search", run.config.seed)

@@ -100,7 +100,7 @@ def clips_from_store(run_dir: Path, media_dir: Path, limit: int = 3) -> list[Cli
     store_dir = run_dir / "store"
     if not (store_dir / "episodes").is_dir():
         return []
-    from vlasteer.store import EpisodeStore
+    from vlasteer.rollouts.store import EpisodeStore
 
     store = EpisodeStore(store_dir)
     df = store.episodes()

@@ -150,8 +150,8 @@ def test_an_episode_does_not_depend_on_what_ran_in_its_slot_before(env):
 
 def test_the_rollout_engine_runs_libero_episodes_over_the_wire(env):
     """vlasteer's own rollout engine, with the env's wait steps and limits, against a websocket server."""
-    from vlasteer.language_sources import TaskInstruction
-    from vlasteer.rollout import run_episodes
+    from vlasteer.rollouts.language_sources import TaskInstruction
+    from vlasteer.rollouts.rollout import run_episodes
     from vlasteer.vlas.openpi import OpenPIClientConfig
     from vlasteer.vlas.openpi import OpenPIVLA
     from vlasteer.vlas.openpi import PolicyServer

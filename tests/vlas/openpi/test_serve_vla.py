@@ -17,11 +17,11 @@ from openpi_fakes import H
 from openpi_fakes import free_port
 from openpi_fakes import tabletop_obs
 
+from vlasteer.deploy.serve_vla import ServeVLAConfig
+from vlasteer.deploy.serve_vla import build_server
+from vlasteer.deploy.serve_vla import load_vla
 from vlasteer.errors import ConfigError
 from vlasteer.errors import VlasteerError
-from vlasteer.serve_vla import ServeVLAConfig
-from vlasteer.serve_vla import build_server
-from vlasteer.serve_vla import load_vla
 from vlasteer.vla import VLAError
 from vlasteer.vlas.openpi import OpenPIClientConfig
 from vlasteer.vlas.openpi import OpenPIVLA

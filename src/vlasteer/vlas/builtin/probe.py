@@ -10,7 +10,7 @@ variant so that differences are paired:
   - ``oracle``: at each replan step, the subtask instruction the simulator says is under way;
   - each visual condition other than ``nominal`` (viewpoint, distractors, ...), nominal instruction.
 It prints success rate +- standard error per task and variant and can write everything as JSON.
-Episodes run on the rollout engine (``vlasteer.rollout.run_episodes``); infrastructure faults are
+Episodes run on the rollout engine (``vlasteer.rollouts.rollout.run_episodes``); infrastructure faults are
 excluded from the rates and counted.
 Episode seeds start above the training seed space, so no probe episode was a training demo.
 """
@@ -31,9 +31,9 @@ from vlasteer.config import write_json
 from vlasteer.environment import EpisodeSpec
 from vlasteer.errors import ConfigError
 from vlasteer.errors import check_name
-from vlasteer.language_sources import OracleSubtasks
-from vlasteer.language_sources import TaskInstruction
-from vlasteer.rollout import run_episodes
+from vlasteer.rollouts.language_sources import OracleSubtasks
+from vlasteer.rollouts.language_sources import TaskInstruction
+from vlasteer.rollouts.rollout import run_episodes
 from vlasteer.vla import VLA
 from vlasteer.vlas.builtin.train import TRAIN_SEED_SPACE
 

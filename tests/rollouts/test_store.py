@@ -17,14 +17,14 @@ import pyarrow.parquet as pq
 import pytest
 
 from vlasteer.errors import VlasteerError
-from vlasteer.language_sources import TaskInstruction
-from vlasteer.store import COLUMNS
-from vlasteer.store import EpisodeStore
-from vlasteer.store import episode_key
-from vlasteer.store import run_stored
-from vlasteer.testing import PointReachEnv
-from vlasteer.testing import PromptedPointVLA
-from vlasteer.testing import point_specs
+from vlasteer.rollouts.language_sources import TaskInstruction
+from vlasteer.rollouts.store import COLUMNS
+from vlasteer.rollouts.store import EpisodeStore
+from vlasteer.rollouts.store import episode_key
+from vlasteer.rollouts.store import run_stored
+from vlasteer.testing.fakes import PointReachEnv
+from vlasteer.testing.fakes import PromptedPointVLA
+from vlasteer.testing.fakes import point_specs
 
 
 def outcome(results):
@@ -116,9 +116,9 @@ def test_store_refuses_a_foreign_directory_and_duplicate_specs(tmp_path):
 KILL_SCRIPT = textwrap.dedent(
     """
     import sys
-    from vlasteer.language_sources import TaskInstruction
-    from vlasteer.store import EpisodeStore, run_stored
-    from vlasteer.testing import PointReachEnv, PromptedPointVLA, point_specs
+    from vlasteer.rollouts.language_sources import TaskInstruction
+    from vlasteer.rollouts.store import EpisodeStore, run_stored
+    from vlasteer.testing.fakes import PointReachEnv, PromptedPointVLA, point_specs
     store = EpisodeStore(sys.argv[1], flush_every=2)
     run_stored(store, "kill-test", PointReachEnv(2), PromptedPointVLA(latency_s=0.03), TaskInstruction(),
                point_specs(int(sys.argv[2])), progress=False, record_frames=True)

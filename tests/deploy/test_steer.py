@@ -9,24 +9,24 @@ import time
 
 import numpy as np
 import pytest
-
 from steer_fakes import EchoPromptVLA
 from steer_fakes import FakeLFP
 from steer_fakes import PsiHead
 from steer_fakes import obs
+
 from vlasteer.calibration import Threshold
+from vlasteer.deploy.steer import AsyncLFP
+from vlasteer.deploy.steer import SteerConfig
+from vlasteer.deploy.steer import SteeredVLA
+from vlasteer.deploy.steer import Steerer
+from vlasteer.deploy.steer import make_gate
+from vlasteer.deploy.steer import steered_source
 from vlasteer.errors import ConfigError
-from vlasteer.language_sources import LanguageSourceError
-from vlasteer.rollout import run_episodes
-from vlasteer.steer import AsyncLFP
-from vlasteer.steer import SteerConfig
-from vlasteer.steer import SteeredVLA
-from vlasteer.steer import Steerer
-from vlasteer.steer import make_gate
-from vlasteer.steer import steered_source
-from vlasteer.testing import PointReachEnv
-from vlasteer.testing import PromptedPointVLA
-from vlasteer.testing import point_specs
+from vlasteer.rollouts.language_sources import LanguageSourceError
+from vlasteer.rollouts.rollout import run_episodes
+from vlasteer.testing.fakes import PointReachEnv
+from vlasteer.testing.fakes import PromptedPointVLA
+from vlasteer.testing.fakes import point_specs
 
 
 def _steerer(variant: str, lfp: FakeLFP, tmp_path=None, q_hat: float = 0.5, **kw) -> Steerer:

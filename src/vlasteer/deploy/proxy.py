@@ -54,13 +54,13 @@ import websockets.sync.client
 import websockets.sync.server
 
 from vlasteer.config import parse
+from vlasteer.deploy.steer import SteerConfig
+from vlasteer.deploy.steer import Steerer
+from vlasteer.deploy.steer import always_steer
+from vlasteer.deploy.steer import make_gate
 from vlasteer.errors import ConfigError
 from vlasteer.errors import VlasteerError
-from vlasteer.language_sources import Gate
-from vlasteer.steer import SteerConfig
-from vlasteer.steer import Steerer
-from vlasteer.steer import always_steer
-from vlasteer.steer import make_gate
+from vlasteer.rollouts.language_sources import Gate
 from vlasteer.vlas.openpi import protocol
 from vlasteer.vlas.openpi.server import RequestError
 from vlasteer.vlas.openpi.server import parse_frame

@@ -33,7 +33,7 @@ import numpy as np
 
 from vlasteer.errors import ConfigError
 from vlasteer.errors import VlasteerError
-from vlasteer.store import EpisodeStore
+from vlasteer.rollouts.store import EpisodeStore
 
 CODEBASE_VERSION = "v2.1"
 DATA_PATH = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"

@@ -7,18 +7,18 @@ import pytest
 
 from vlasteer.environment import EpisodeSpec
 from vlasteer.errors import ConfigError
-from vlasteer.language_sources import ClosedLoopLFP
-from vlasteer.language_sources import LanguageSource
-from vlasteer.language_sources import OpenLoopSequence
-from vlasteer.language_sources import OracleSubtasks
-from vlasteer.language_sources import StaticRewrite
-from vlasteer.language_sources import Steered
-from vlasteer.language_sources import TaskInstruction
-from vlasteer.rollout import run_episodes
-from vlasteer.testing import EchoLanguagePolicy
-from vlasteer.testing import PointReachEnv
-from vlasteer.testing import PromptedPointVLA
-from vlasteer.testing import point_specs
+from vlasteer.rollouts.language_sources import ClosedLoopLFP
+from vlasteer.rollouts.language_sources import LanguageSource
+from vlasteer.rollouts.language_sources import OpenLoopSequence
+from vlasteer.rollouts.language_sources import OracleSubtasks
+from vlasteer.rollouts.language_sources import StaticRewrite
+from vlasteer.rollouts.language_sources import Steered
+from vlasteer.rollouts.language_sources import TaskInstruction
+from vlasteer.rollouts.rollout import run_episodes
+from vlasteer.testing.fakes import EchoLanguagePolicy
+from vlasteer.testing.fakes import PointReachEnv
+from vlasteer.testing.fakes import PromptedPointVLA
+from vlasteer.testing.fakes import point_specs
 
 
 def run(source, specs, b=3, **kw):
@@ -203,8 +203,8 @@ def test_one_source_per_spec_shares_the_batch_and_isolates_faults():
 def test_steered_records_psi_from_an_improvement_gate_and_the_store_keeps_it(tmp_path):
     from vlasteer.calibration import ImprovementGate
     from vlasteer.calibration import Threshold
-    from vlasteer.store import EpisodeStore
-    from vlasteer.store import run_stored
+    from vlasteer.rollouts.store import EpisodeStore
+    from vlasteer.rollouts.store import run_stored
 
     class Head:  # ψ = +1 for "left" tasks, -1 otherwise, read from the features below
         def predict(self, features):

@@ -37,9 +37,9 @@ from vlasteer.environment import SubtaskOracle
 from vlasteer.environment import VecEnv
 from vlasteer.errors import ConfigError
 from vlasteer.errors import VlasteerError
-from vlasteer.language_sources import LanguageSource
-from vlasteer.language_sources import LanguageSourceError
-from vlasteer.language_sources import rows
+from vlasteer.rollouts.language_sources import LanguageSource
+from vlasteer.rollouts.language_sources import LanguageSourceError
+from vlasteer.rollouts.language_sources import rows
 from vlasteer.vla import VLA
 from vlasteer.vla import VLAError
 

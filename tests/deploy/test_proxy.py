@@ -14,17 +14,17 @@ import numpy as np
 import pytest
 import websockets
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
-
 from steer_fakes import EchoPromptVLA
 from steer_fakes import FakeLFP
 from steer_fakes import libero_request
 from steer_fakes import prompt_code
+
+from vlasteer.deploy.proxy import EPISODE_START_KEY
+from vlasteer.deploy.proxy import ProxyConfig
+from vlasteer.deploy.proxy import SteeringProxy
+from vlasteer.deploy.proxy import lfp_view
+from vlasteer.deploy.proxy import load_steering
 from vlasteer.errors import ConfigError
-from vlasteer.proxy import EPISODE_START_KEY
-from vlasteer.proxy import ProxyConfig
-from vlasteer.proxy import SteeringProxy
-from vlasteer.proxy import lfp_view
-from vlasteer.proxy import load_steering
 from vlasteer.vlas.openpi.server import PolicyServer
 
 
@@ -291,7 +291,7 @@ def test_run_directory_names_the_missing_stage(tmp_path):
 def test_cli_registers_the_proxy():
     from vlasteer.cli import COMMANDS
 
-    assert COMMANDS["proxy"][0] == "vlasteer.proxy"
+    assert COMMANDS["proxy"][0] == "vlasteer.deploy.proxy"
 
 
 def test_async_mode_never_waits_for_the_lfp(upstream, tmp_path):
@@ -346,6 +346,7 @@ def _as_from_a_shell() -> None:
 
 def test_cp_gate_psi_and_decision_are_logged_per_connection(upstream, tmp_path):
     from steer_fakes import PsiHead
+
     from vlasteer.calibration import ImprovementGate
     from vlasteer.calibration import Threshold
 

@@ -135,3 +135,12 @@ def make_tiny_qwen3vl(directory: str | Path, *, seed: int = 0, hidden_size: int 
         model = Qwen3VLForConditionalGeneration(config)
     model.save_pretrained(directory)
     return directory
+
+
+def load_tiny_qwen_lfp(directory):
+    """Write a tiny random Qwen3-VL checkpoint to ``directory`` and load it through ``Qwen3VLLFP``."""
+    from vlasteer.lfps.qwen3vl import Qwen3VLLFP
+    from vlasteer.lfps.qwen3vl import Qwen3VLLFPConfig
+
+    path = make_tiny_qwen3vl(directory)
+    return Qwen3VLLFP(Qwen3VLLFPConfig(model=str(path), device="cpu", local_files_only=True))

@@ -12,7 +12,7 @@ can be a client of a remote VLA server (``functools.partial(vlasteer.vlas.openpi
   Ray started on demand.
 
 Results are order-independent: every episode's initial state and VLA noise come from its spec and
-replan index (see ``vlasteer.rollout``), so the same jobs give the same results on every backend.
+replan index (see ``vlasteer.rollouts.rollout``), so the same jobs give the same results on every backend.
 Workers keep each env and VLA they build (keyed by the pickled factory), so a VLA checkpoint is
 loaded once per worker, not once per job.
 
@@ -37,10 +37,10 @@ from typing import runtime_checkable
 from vlasteer.environment import EpisodeSpec
 from vlasteer.environment import VecEnv
 from vlasteer.errors import ConfigError
-from vlasteer.language_sources import LanguageSource
-from vlasteer.rollout import EpisodeResult
-from vlasteer.rollout import RolloutConfig
-from vlasteer.rollout import run_episodes
+from vlasteer.rollouts.language_sources import LanguageSource
+from vlasteer.rollouts.rollout import EpisodeResult
+from vlasteer.rollouts.rollout import RolloutConfig
+from vlasteer.rollouts.rollout import run_episodes
 from vlasteer.vla import VLA
 
 
@@ -376,8 +376,8 @@ def run_jobs(
     the units spread over the workers, and a kill loses at most the units in flight.
     Returns ``result[j][i]`` for ``jobs[j].specs[i]`` (stored episodes are read back without frames).
     """
-    from vlasteer.store import check_unique
-    from vlasteer.store import episode_key
+    from vlasteer.rollouts.store import check_unique
+    from vlasteer.rollouts.store import episode_key
 
     if shard_size is not None and shard_size < 1:
         raise ConfigError(f"shard_size must be >= 1 (or None), got {shard_size}")

@@ -33,7 +33,7 @@ import numpy as np
 
 from vlasteer.environment import EpisodeSpec
 from vlasteer.errors import VlasteerError
-from vlasteer.rollout import EpisodeResult
+from vlasteer.rollouts.rollout import EpisodeResult
 
 FORMAT = "vlasteer-episode-store"
 VERSION = 1
@@ -345,7 +345,7 @@ def run_stored(
     Returns the job's completed results in the order of ``specs``: finished ones read back from the
     store (without frames), new ones as run; specs that ended in errors are returned with ``error`` set.
     """
-    from vlasteer.rollout import run_episodes
+    from vlasteer.rollouts.rollout import run_episodes
 
     specs = list(specs)
     check_unique(specs, job)

@@ -9,15 +9,15 @@ import pytest
 
 from vlasteer.environment import EpisodeSpec
 from vlasteer.errors import ConfigError
-from vlasteer.language_sources import TaskInstruction
-from vlasteer.rollout import RolloutConfig
-from vlasteer.rollout import format_summary
-from vlasteer.rollout import noise_seed
-from vlasteer.rollout import run_episodes
-from vlasteer.rollout import summarize
-from vlasteer.testing import PointReachEnv
-from vlasteer.testing import PromptedPointVLA
-from vlasteer.testing import point_specs
+from vlasteer.rollouts.language_sources import TaskInstruction
+from vlasteer.rollouts.rollout import RolloutConfig
+from vlasteer.rollouts.rollout import format_summary
+from vlasteer.rollouts.rollout import noise_seed
+from vlasteer.rollouts.rollout import run_episodes
+from vlasteer.rollouts.rollout import summarize
+from vlasteer.testing.fakes import PointReachEnv
+from vlasteer.testing.fakes import PromptedPointVLA
+from vlasteer.testing.fakes import point_specs
 from vlasteer.vla import VLAMetadata
 
 
@@ -300,7 +300,7 @@ def test_engine_drives_the_real_tabletop_batch_independently():
 
 
 def test_a_vla_that_stays_down_stops_the_run_with_a_clear_error():
-    from vlasteer.rollout import VLAUnavailableError
+    from vlasteer.rollouts.rollout import VLAUnavailableError
 
     seen = []
     vla = PromptedPointVLA(fail_calls=frozenset(range(3, 1000)))  # up for 3 calls, then down

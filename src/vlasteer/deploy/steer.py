@@ -55,12 +55,12 @@ from vlasteer.environment import EpisodeSpec
 from vlasteer.environment import Observation
 from vlasteer.errors import ConfigError
 from vlasteer.errors import check_name
-from vlasteer.language_sources import ClosedLoopLFP
-from vlasteer.language_sources import Gate
-from vlasteer.language_sources import LanguagePolicyLike
-from vlasteer.language_sources import LanguageSource
-from vlasteer.language_sources import LanguageSourceError
-from vlasteer.language_sources import Steered
+from vlasteer.rollouts.language_sources import ClosedLoopLFP
+from vlasteer.rollouts.language_sources import Gate
+from vlasteer.rollouts.language_sources import LanguagePolicyLike
+from vlasteer.rollouts.language_sources import LanguageSource
+from vlasteer.rollouts.language_sources import LanguageSourceError
+from vlasteer.rollouts.language_sources import Steered
 from vlasteer.vla import VLA
 from vlasteer.vla import VLAMetadata
 

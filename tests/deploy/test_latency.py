@@ -1,4 +1,4 @@
-"""``vlasteer.latency``: the E6 measuring core the bench and ``vlasteer evaluate`` share.
+"""``vlasteer.deploy.latency``: the E6 measuring core the bench and ``vlasteer evaluate`` share.
 
 A fake LFP with a known sleep and a VLA that echoes its prompt, on the built-in tabletop with short
 episodes: the rows must put the LFP's latency on the critical path for sync and off it for async, pace
@@ -10,20 +10,20 @@ from __future__ import annotations
 import math
 
 import pytest
-
 from steer_fakes import EchoPromptVLA
 from steer_fakes import FakeLFP
 from steer_fakes import PsiHead
+
 from vlasteer.calibration import ImprovementGate
 from vlasteer.calibration import Threshold
+from vlasteer.deploy.latency import PacedVLA
+from vlasteer.deploy.latency import markdown
+from vlasteer.deploy.latency import measure
+from vlasteer.deploy.latency import run_arm
 from vlasteer.environment import EpisodeSpec
 from vlasteer.envs.tabletop import TRAIN_TASKS
 from vlasteer.envs.tabletop import TabletopConfig
 from vlasteer.envs.tabletop import TabletopEnv
-from vlasteer.latency import PacedVLA
-from vlasteer.latency import markdown
-from vlasteer.latency import measure
-from vlasteer.latency import run_arm
 
 ARMS = [("vla_only", None), ("sync", "fake"), ("async", "fake")]
 

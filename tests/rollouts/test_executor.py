@@ -8,20 +8,20 @@ import pytest
 
 from vlasteer.errors import ConfigError
 from vlasteer.errors import UnknownNameError
-from vlasteer.executor import Executor
-from vlasteer.executor import InProcessExecutor
-from vlasteer.executor import Job
-from vlasteer.executor import ProcessPoolExecutor
-from vlasteer.executor import make_executor
-from vlasteer.executor import run_jobs
-from vlasteer.executor import shard
-from vlasteer.language_sources import OracleSubtasks
-from vlasteer.language_sources import TaskInstruction
-from vlasteer.store import EpisodeStore
-from vlasteer.testing import DyingEnvFactory
-from vlasteer.testing import PointReachEnv
-from vlasteer.testing import PromptedPointVLA
-from vlasteer.testing import point_specs
+from vlasteer.rollouts.executor import Executor
+from vlasteer.rollouts.executor import InProcessExecutor
+from vlasteer.rollouts.executor import Job
+from vlasteer.rollouts.executor import ProcessPoolExecutor
+from vlasteer.rollouts.executor import make_executor
+from vlasteer.rollouts.executor import run_jobs
+from vlasteer.rollouts.executor import shard
+from vlasteer.rollouts.language_sources import OracleSubtasks
+from vlasteer.rollouts.language_sources import TaskInstruction
+from vlasteer.rollouts.store import EpisodeStore
+from vlasteer.testing.fakes import DyingEnvFactory
+from vlasteer.testing.fakes import PointReachEnv
+from vlasteer.testing.fakes import PromptedPointVLA
+from vlasteer.testing.fakes import point_specs
 
 
 def jobs(b: int = 4) -> list[Job]:
@@ -166,9 +166,9 @@ def test_bad_executor_config_is_explained():
 def test_rollouts_over_an_openpi_server_match_in_process_and_stop_when_it_goes_down():
     # remote workers talk to a VLA server by URL: a loopback server stands in for the GPU machine
     openpi = pytest.importorskip("vlasteer.vlas.openpi")
-    from vlasteer.rollout import RolloutConfig
-    from vlasteer.rollout import VLAUnavailableError
-    from vlasteer.rollout import run_episodes
+    from vlasteer.rollouts.rollout import RolloutConfig
+    from vlasteer.rollouts.rollout import VLAUnavailableError
+    from vlasteer.rollouts.rollout import run_episodes
 
     specs = point_specs(8)
     ref = run_episodes(PointReachEnv(4), PromptedPointVLA(), TaskInstruction(), specs, progress=False)
@@ -192,7 +192,7 @@ class _Closable:
 
 
 def test_the_worker_cache_closes_what_it_evicts_least_recently_used_first() -> None:
-    from vlasteer import executor
+    from vlasteer.rollouts import executor
 
     partial = functools.partial
     executor._CACHE.clear()

@@ -11,14 +11,14 @@ import pytest
 from PIL import Image
 
 from vlasteer.errors import VlasteerError
-from vlasteer.language_sources import OracleSubtasks
-from vlasteer.language_sources import TaskInstruction
-from vlasteer.lerobot_export import export_lerobot
-from vlasteer.store import EpisodeStore
-from vlasteer.store import run_stored
-from vlasteer.testing import PointReachEnv
-from vlasteer.testing import PromptedPointVLA
-from vlasteer.testing import point_specs
+from vlasteer.rollouts.language_sources import OracleSubtasks
+from vlasteer.rollouts.language_sources import TaskInstruction
+from vlasteer.rollouts.lerobot_export import export_lerobot
+from vlasteer.rollouts.store import EpisodeStore
+from vlasteer.rollouts.store import run_stored
+from vlasteer.testing.fakes import PointReachEnv
+from vlasteer.testing.fakes import PromptedPointVLA
+from vlasteer.testing.fakes import point_specs
 
 
 @pytest.fixture

@@ -10,13 +10,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vlasteer.best_arm import BASE
-from vlasteer.best_arm import BestArmConfig
 from vlasteer.errors import VlasteerError
-from vlasteer.testing import PointReachEnv
-from vlasteer.testing import PromptedPointVLA
+from vlasteer.phases.best_arm import BASE
+from vlasteer.phases.best_arm import BestArmConfig
+from vlasteer.testing.fakes import PointReachEnv
+from vlasteer.testing.fakes import PromptedPointVLA
 
-BENCH = Path(__file__).resolve().parents[1] / "bench" / "search_efficiency_tabletop.py"
+BENCH = Path(__file__).resolve().parents[2] / "bench" / "search_efficiency_tabletop.py"
 
 
 @pytest.fixture(scope="module")

@@ -9,17 +9,17 @@ import math
 import numpy as np
 import pytest
 
-from vlasteer.best_arm import BASE
-from vlasteer.best_arm import METHODS
-from vlasteer.best_arm import BestArmConfig
-from vlasteer.best_arm import BestArmSearch
-from vlasteer.best_arm import Pull
-from vlasteer.best_arm import kl_bounds
-from vlasteer.best_arm import load_search
-from vlasteer.best_arm import make_search
 from vlasteer.errors import ConfigError
 from vlasteer.errors import UnknownNameError
 from vlasteer.errors import VlasteerError
+from vlasteer.phases.best_arm import BASE
+from vlasteer.phases.best_arm import METHODS
+from vlasteer.phases.best_arm import BestArmConfig
+from vlasteer.phases.best_arm import BestArmSearch
+from vlasteer.phases.best_arm import Pull
+from vlasteer.phases.best_arm import kl_bounds
+from vlasteer.phases.best_arm import load_search
+from vlasteer.phases.best_arm import make_search
 
 CANDIDATES = [f"seq{i:02d}" for i in range(16)]
 
@@ -311,7 +311,7 @@ def test_e8_benchmark_runs_and_writes_json(tmp_path, capsys, monkeypatch):
     import sys
     from pathlib import Path
 
-    path = Path(__file__).resolve().parents[1] / "bench" / "search_efficiency.py"
+    path = Path(__file__).resolve().parents[2] / "bench" / "search_efficiency.py"
     spec = importlib.util.spec_from_file_location("search_efficiency", path)
     bench = importlib.util.module_from_spec(spec)
     monkeypatch.setitem(sys.modules, spec.name, bench)  # dataclasses look their module up there

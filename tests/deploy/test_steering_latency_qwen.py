@@ -13,8 +13,8 @@ from pathlib import Path
 
 import pytest
 import torch
-
 from steer_fakes import EchoPromptVLA
+
 from vlasteer.environment import EpisodeSpec
 from vlasteer.envs.tabletop import TRAIN_TASKS
 from vlasteer.envs.tabletop import TabletopConfig
@@ -25,7 +25,7 @@ torch.set_num_threads(1)
 
 @pytest.fixture(scope="module")
 def bench():
-    path = Path(__file__).resolve().parents[1] / "bench" / "steering_latency.py"
+    path = Path(__file__).resolve().parents[2] / "bench" / "steering_latency.py"
     spec = importlib.util.spec_from_file_location("steering_latency", path)
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module  # dataclasses look their module up there

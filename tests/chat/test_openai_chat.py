@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from vlasteer.chat.openai_chat import ChatClient
+from vlasteer.chat.openai_chat import ChatConfig
+from vlasteer.chat.openai_chat import ChatError
+from vlasteer.chat.openai_chat import extract_json
+from vlasteer.chat.openai_chat import user_message
 from vlasteer.errors import ConfigError
-from vlasteer.openai_chat import ChatClient
-from vlasteer.openai_chat import ChatConfig
-from vlasteer.openai_chat import ChatError
-from vlasteer.openai_chat import extract_json
-from vlasteer.openai_chat import user_message
-from vlasteer.testing_openai import FakeChatServer
-from vlasteer.testing_openai import Reply
+from vlasteer.testing.openai_server import FakeChatServer
+from vlasteer.testing.openai_server import Reply
 
 
 def config(server: FakeChatServer, **overrides) -> ChatConfig:

@@ -4,7 +4,7 @@ Used by ``bench/steering_latency.py`` (the benchmark, with stand-in and real LFP
 evaluate`` (E6 for the run's own π^RFT and improvement head, ``RUN/metrics/E6.json``).
 
 An *arm* is one way of choosing the VLA's prompt: ``vla_only`` (the task instruction), ``sync`` (each
-replan step waits for the LFP's ℓ_t, the paper) or ``async`` (``vlasteer.steer.AsyncLFP``: the LFP runs
+replan step waits for the LFP's ℓ_t, the paper) or ``async`` (``vlasteer.deploy.steer.AsyncLFP``: the LFP runs
 beside the loop and a replan step never waits for it). Every steered arm runs the NR variant (always
 steer): the gate runs once per episode, and is timed within the first step, but is not what is measured.
 
@@ -149,12 +149,12 @@ def run_arm(
     ``ImprovementGate`` to include the improvement head's cost). ``max_steps`` caps every episode
     (None: the environment's own limit).
     """
-    from vlasteer.language_sources import TaskInstruction
-    from vlasteer.rollout import run_episodes
-    from vlasteer.steer import AsyncLFP
-    from vlasteer.steer import SteerConfig
-    from vlasteer.steer import always_steer
-    from vlasteer.steer import steered_source
+    from vlasteer.deploy.steer import AsyncLFP
+    from vlasteer.deploy.steer import SteerConfig
+    from vlasteer.deploy.steer import always_steer
+    from vlasteer.deploy.steer import steered_source
+    from vlasteer.rollouts.language_sources import TaskInstruction
+    from vlasteer.rollouts.rollout import run_episodes
 
     if arm not in ARMS:
         raise ValueError(f"unknown arm {arm!r}; choose one of {', '.join(ARMS)}")
@@ -204,16 +204,6 @@ def run_arm(
         row["staleness_replans"] = _mean(inner.staleness)
         row["first_steps_on_instruction"] = sum(r.prompts[0] == r.instruction for r in ok)
     return row
-
-
-def load_tiny_qwen_lfp(directory):
-    """Write a tiny random Qwen3-VL checkpoint to ``directory`` and load it through ``Qwen3VLLFP``."""
-    from vlasteer.lfps.qwen3vl import Qwen3VLLFP
-    from vlasteer.lfps.qwen3vl import Qwen3VLLFPConfig
-    from vlasteer.testing_qwen import make_tiny_qwen3vl
-
-    path = make_tiny_qwen3vl(directory)
-    return Qwen3VLLFP(Qwen3VLLFPConfig(model=str(path), device="cpu", local_files_only=True))
 
 
 def aggregate(regime: str, arm: str, latency: float | str | None, reps: list[dict]) -> dict:
