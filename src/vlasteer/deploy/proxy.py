@@ -31,7 +31,6 @@ and out, fallback reason, timings). See ``docs/deployment.md``.
 from __future__ import annotations
 
 import contextlib
-import hmac
 import http
 import importlib
 import inspect
@@ -44,6 +43,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from dataclasses import field
 from pathlib import Path
 from typing import Any
 from typing import Literal
@@ -64,6 +64,7 @@ from vlasteer.rollouts.language_sources import Gate
 from vlasteer.vlas.openpi import protocol
 from vlasteer.vlas.openpi.server import RequestError
 from vlasteer.vlas.openpi.server import parse_frame
+from vlasteer.vlas.openpi.ws_server import WebsocketServer
 
 logger = logging.getLogger(__name__)
 
@@ -140,10 +141,13 @@ class ProxyConfig:
     """Start a new episode when a connection's prompt changes (after the explicit field and new connections)."""
     log: Path | None = Path("vlasteer-proxy.jsonl")
     """Append one JSON line per request here (decision, ψ, prompts, fallbacks, timings); None disables."""
-    connect_timeout_s: float = 10.0
-    """Seconds to open the upstream connection and receive its metadata."""
+    connect_timeout_s: float = 5.0
+    """Seconds to open the upstream connection and receive its metadata, in all. Keep it under the
+    clients' own handshake timeout (10 s in openpi's client), so they see the proxy's 503, not a timeout."""
     request_timeout_s: float = 30.0
     """Seconds to wait for each upstream reply."""
+    wire: protocol.WireLimits = field(default_factory=protocol.WireLimits)
+    """Limits on what one client request may carry (frame size, prompt length) and the error detail sent."""
 
     def __post_init__(self) -> None:
         protocol.ws_url(self.upstream)
@@ -299,8 +303,10 @@ class UpstreamError(VlasteerError):
     """The upstream policy server is unreachable, refused us, or sent something that is not openpi."""
 
 
-class SteeringProxy:
+class SteeringProxy(WebsocketServer):
     """The proxy server; ``start()``/``stop()`` in a background thread, or ``serve_forever()``."""
+
+    kind = "proxy"
 
     def __init__(
         self,
@@ -310,6 +316,7 @@ class SteeringProxy:
         *,
         make_steerer: Callable[[], Steerer] | None = None,
     ) -> None:
+        super().__init__(config.host, config.port, api_key=config.api_key, limits=config.wire)
         self.config = config
         self.upstream_url = protocol.ws_url(config.upstream)
         self._lfp = lfp
@@ -319,92 +326,37 @@ class SteeringProxy:
         self._make_steerer = make_steerer or (
             lambda: Steerer(self._lfp, _SerialGate(self._gate, self._gate_lock), self._steer_config)
         )
-        self._api_key = config.api_key or None
         self.log = JsonlLog(config.log)
-        self._server: websockets.sync.server.Server | None = None
-        self._thread: threading.Thread | None = None
-        self._opened: dict[
-            int, tuple[Any, bytes]
-        ] = {}  # id(client connection) -> (upstream ws, metadata frame)
+        # Upstreams opened during a handshake, until its handler takes them (or the handshake fails):
+        # client connection -> (upstream ws, metadata frame, time opened).
+        self._opened: dict[Any, tuple[Any, bytes, float]] = {}
         self._opened_lock = threading.Lock()
         self._ids = itertools.count(1)
         self._options = _connect_options()
 
-    # -- lifecycle ---------------------------------------------------------------------------
-
     @property
-    def port(self) -> int:
-        if self._server is None:
-            return self.config.port
-        return int(self._server.socket.getsockname()[1])
-
-    @property
-    def url(self) -> str:
-        host = f"[{self.config.host}]" if ":" in self.config.host else self.config.host
-        return f"ws://{host}:{self.port}"
-
-    def _bind(self) -> None:
-        if self._server is not None:
-            raise VlasteerError("this proxy is already running; stop() it first")
-        try:
-            self._server = websockets.sync.server.serve(
-                self._handle,
-                self.config.host,
-                self.config.port,
-                process_request=self._process_request,
-                close_timeout=1.0,  # a refused or dying client must not hold up shutdown
-                **protocol.SOCKET_OPTIONS,
-            )
-        except OSError as err:
-            raise VlasteerError(
-                f"cannot listen on {self.config.host}:{self.config.port}: {err.strerror or err}. "
-                "Is another server on that port? Pass --port or stop the other one."
-            ) from None
-        logger.info("steering proxy on %s -> %s", self.url, self.upstream_url)
-
-    def start(self) -> SteeringProxy:
-        self._bind()
-        assert self._server is not None
-        self._thread = threading.Thread(target=self._server.serve_forever, name="vlasteer-proxy", daemon=True)
-        self._thread.start()
-        return self
-
-    def serve_forever(self, on_ready: Callable[[SteeringProxy], None] | None = None) -> None:
-        self._bind()
-        assert self._server is not None
-        try:
-            if on_ready is not None:
-                on_ready(self)
-            self._server.serve_forever()
-        except KeyboardInterrupt:
-            logger.info("interrupted; shutting down")
-        finally:
-            self.stop()
-
-    def stop(self) -> None:
-        server, self._server = self._server, None
-        if server is not None:
-            server.shutdown()
-        if self._thread is not None and self._thread is not threading.current_thread():
-            self._thread.join(timeout=10.0)
-        self._thread = None
+    def pending_upstreams(self) -> int:
+        """Upstream connections opened for handshakes that have not reached their handler yet."""
         with self._opened_lock:
-            for ws, _ in self._opened.values():
-                with contextlib.suppress(Exception):
-                    ws.close()
+            return len(self._opened)
+
+    def _on_start(self) -> None:
+        logger.info("steering proxy on %s:%s -> %s", self.host, self._requested_port, self.upstream_url)
+
+    def _on_stop(self) -> None:
+        with self._opened_lock:
+            opened = list(self._opened.values())
             self._opened.clear()
+        for ws, _, _ in opened:
+            with contextlib.suppress(Exception):
+                ws.close()
         self.log.close()
-
-    def __enter__(self) -> SteeringProxy:
-        return self.start()
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
 
     # -- upstream ----------------------------------------------------------------------------
 
     def _open_upstream(self) -> tuple[Any, bytes]:
         cfg = self.config
+        deadline = time.monotonic() + cfg.connect_timeout_s  # connect and metadata together
         try:
             ws = websockets.sync.client.connect(
                 self.upstream_url,
@@ -412,7 +364,7 @@ class SteeringProxy:
                 open_timeout=cfg.connect_timeout_s,
                 close_timeout=1.0,
                 **self._options,
-                **protocol.SOCKET_OPTIONS,
+                **{**protocol.SOCKET_OPTIONS, "max_size": self.limits.max_frame_bytes},
             )
         except websockets.InvalidStatus as err:
             status = err.response.status_code
@@ -426,11 +378,12 @@ class SteeringProxy:
                 "start it or fix --upstream"
             ) from None
         try:
-            metadata = ws.recv(timeout=cfg.connect_timeout_s)
+            metadata = ws.recv(timeout=max(0.0, deadline - time.monotonic()))
         except (TimeoutError, websockets.ConnectionClosed) as err:
             ws.close()
             raise UpstreamError(
-                f"upstream {self.upstream_url} sent no metadata frame ({type(err).__name__})"
+                f"upstream {self.upstream_url} sent no metadata frame within {cfg.connect_timeout_s} s "
+                f"({type(err).__name__})"
             ) from None
         if isinstance(metadata, str):
             ws.close()
@@ -439,40 +392,63 @@ class SteeringProxy:
             )
         return ws, metadata
 
-    # -- protocol ----------------------------------------------------------------------------
+    # -- the handshake -----------------------------------------------------------------------
+
+    def _health(self, connection: Any) -> Any:
+        if protocol.check_health(self.upstream_url, timeout_s=min(2.0, self.config.connect_timeout_s)):
+            return connection.respond(http.HTTPStatus.OK, f"OK; upstream {self.upstream_url} healthy\n")
+        return connection.respond(
+            http.HTTPStatus.SERVICE_UNAVAILABLE,
+            f"upstream {self.upstream_url} is not answering /healthz\n",
+        )
 
     def _process_request(self, connection: Any, request: Any) -> Any:
-        if request.path == protocol.HEALTH_PATH:
-            if protocol.check_health(self.upstream_url, timeout_s=min(2.0, self.config.connect_timeout_s)):
-                return connection.respond(http.HTTPStatus.OK, f"OK; upstream {self.upstream_url} healthy\n")
-            return connection.respond(
-                http.HTTPStatus.SERVICE_UNAVAILABLE,
-                f"upstream {self.upstream_url} is not answering /healthz\n",
-            )
-        if self._api_key is not None:
-            given = request.headers.get("Authorization", "")
-            if not hmac.compare_digest(given.encode(), f"Api-Key {self._api_key}".encode()):
-                return connection.respond(
-                    http.HTTPStatus.UNAUTHORIZED,
-                    "missing or wrong API key: send 'Authorization: Api-Key <key>'\n",
-                )
+        refused = super()._process_request(connection, request)
+        if refused is not None:
+            return refused
+        # websockets checks the upgrade only after this hook: check it first, so that a plain HTTP
+        # request (426/400) never opens an upstream connection.
+        response = connection.protocol.accept(request)
+        if response.status_code != http.HTTPStatus.SWITCHING_PROTOCOLS:
+            return response
+        self._close_stale_upstreams()
         # Open the upstream before accepting, so a dead upstream is a clear HTTP 503 at connect time.
         try:
-            opened = self._open_upstream()
+            ws, metadata = self._open_upstream()
         except UpstreamError as err:
             logger.warning("refusing a client: %s", err)
             return connection.respond(http.HTTPStatus.SERVICE_UNAVAILABLE, f"{err}\n")
         with self._opened_lock:
-            self._opened[id(connection)] = opened
-        return None
+            self._opened[connection] = (ws, metadata, time.monotonic())
+        return response
+
+    def _process_response(self, connection: Any, request: Any, response: Any) -> None:
+        if response.status_code != http.HTTPStatus.SWITCHING_PROTOCOLS:  # no handler will take it
+            self._close_upstream(connection)
+
+    def _close_upstream(self, connection: Any) -> None:
+        with self._opened_lock:
+            opened = self._opened.pop(connection, None)
+        if opened is not None:
+            with contextlib.suppress(Exception):
+                opened[0].close()
+
+    def _close_stale_upstreams(self) -> None:
+        # A client that vanishes between our 101 and its handler leaves its upstream here; websockets
+        # gives up on a handshake after 10 s, so anything older was never taken.
+        cutoff = time.monotonic() - 30.0
+        with self._opened_lock:
+            stale = [c for c, (_, _, opened_at) in self._opened.items() if opened_at < cutoff]
+        for connection in stale:
+            self._close_upstream(connection)
 
     def _handle(self, connection: websockets.sync.server.ServerConnection) -> None:
         with self._opened_lock:
-            opened = self._opened.pop(id(connection), None)
+            opened = self._opened.pop(connection, None)
         if opened is None:  # the handshake raced a shutdown
             connection.close(code=protocol.ERROR_CLOSE_CODE, reason="upstream not connected")
             return
-        upstream, metadata = opened
+        upstream, metadata, _ = opened
         cid = next(self._ids)
         steerer = self._make_steerer()
         session = _Session(self, cid, connection, upstream, steerer)
@@ -482,6 +458,9 @@ class SteeringProxy:
             session.serve()
         except websockets.ConnectionClosed:
             logger.info("connection %d closed", cid)
+        except Exception as err:  # whatever broke, the client gets the openpi error frame
+            logger.exception("connection %d: error; sent it to the client and closed", cid)
+            self.send_error(connection, f"vlasteer proxy: {self.error_text(err)}")
         finally:
             with contextlib.suppress(Exception):
                 upstream.close()
@@ -501,10 +480,7 @@ class _Session:
         self.start_next = True  # a new connection starts an episode
 
     def _fail(self, text: str) -> None:
-        """The openpi way: a text frame with the cause, then a close."""
-        with contextlib.suppress(websockets.ConnectionClosed):
-            self.client.send(text)
-            self.client.close(code=protocol.ERROR_CLOSE_CODE, reason="error; cause in previous frame")
+        self.proxy.send_error(self.client, text)
 
     def serve(self) -> None:
         while True:
@@ -512,19 +488,23 @@ class _Session:
             t0 = time.perf_counter()
             try:
                 request = parse_frame(message)
-            except RequestError as err:
+                protocol.check_prompt(request, self.proxy.limits)
+                protocol.check_finite(request)
+            except (RequestError, protocol.FrameError) as err:
+                logger.warning("connection %d: bad request: %s", self.cid, err)
                 self._fail(f"vlasteer proxy: bad request: {err}")
                 return
             if protocol.CONTROL_KEY in request:
                 if str(request[protocol.CONTROL_KEY]) == "episode_start":
                     self.start_next = True
-                self.client.send(protocol.packb({"__ack__": str(request[protocol.CONTROL_KEY])}))
+                self.client.send(protocol.packb({"__ack__": str(request[protocol.CONTROL_KEY])[:100]}))
                 continue
             if not self._relay(request, t0):
                 return
 
     def _relay(self, request: dict[str, Any], t0: float) -> bool:
-        start = bool(request.pop(EPISODE_START_KEY, False)) or self.start_next
+        flag = request.pop(EPISODE_START_KEY, False)
+        start = (isinstance(flag, (bool, int, np.bool_, np.integer)) and bool(flag)) or self.start_next
         self.start_next = False
         original = request.get("prompt")
         entry: dict[str, Any] = {"time": time.time(), "connection": self.cid}
@@ -577,8 +557,9 @@ class _Session:
             entry["upstream_ms"] = (time.perf_counter() - t1) * 1e3
             try:
                 result = protocol.unpackb(reply)
-            except Exception as err:
-                entry["error"] = f"upstream reply is not msgpack ({type(err).__name__}: {err})"
+                _check_reply(result)
+            except protocol.FrameError as err:
+                entry["error"] = f"upstream reply is unusable: {err}"
             else:
                 if isinstance(result, dict):
                     entry["total_ms"] = (time.perf_counter() - t0) * 1e3
@@ -596,6 +577,13 @@ class _Session:
         self.proxy.log.write(entry)
         self._fail(f"vlasteer proxy: {entry['error']} ({self.proxy.upstream_url})")
         return False
+
+
+def _check_reply(result: Any) -> None:
+    """A robot must never receive NaN actions, whatever the upstream sent."""
+    actions = result.get("actions") if isinstance(result, dict) else None
+    if isinstance(actions, np.ndarray) and actions.dtype.kind == "f" and not np.isfinite(actions).all():
+        raise protocol.FrameError("its actions have NaN or infinite values")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -5,19 +5,25 @@ included, can drive it. Differences from openpi's ``WebsocketPolicyServer``, all
 
 - binds 127.0.0.1 by default and can require ``Authorization: Api-Key <key>`` (401 otherwise;
   ``/healthz`` stays open so that load balancers can probe it);
+- **hostile input is refused early** (``WireLimits``): frames over ``max_frame_mb`` are closed
+  before they are read, the codec refuses non-numeric arrays before building them, and each request
+  is validated on its own (prompt type and length, seed range, finite floats) before it can join a
+  batch, so a bad request fails alone with a clear error and never slows its neighbours;
 - **micro-batching**: openpi clients send one observation per request, but our VLAs are batched.
   Requests that arrive within ``batch_wait_ms`` of each other (typically from one client's pool
   of connections, or from many env workers) are stacked into one ``VLA.infer`` call of up to
   ``max_batch`` rows. The window closes early once every open connection has a request queued,
-  so a single connection (the official client) never waits. Each reply still carries its own row. Requests whose arrays differ in shape
-  are batched separately. If a batched call raises, each of its requests is retried alone, so one
-  bad request cannot fail its neighbours;
+  so a single connection (the official client) never waits. Each reply still carries its own row.
+  Requests whose arrays differ in shape are batched separately. If a batched call raises, each of
+  its requests is retried alone, so one request the VLA cannot use cannot fail its neighbours;
+- a VLA output that is not finite is a ``VLAError`` for that row, never a reply;
 - an optional integer ``noise_seed`` in a request is passed to the VLA as that row's seed, which
   makes sampling over the wire reproducible (openpi servers ignore the key's absence);
 - control messages (``{"__ctrl__": "episode_start", ...}``, sent by some openpi forks' clients) are
   acknowledged with ``{"__ack__": ...}``; the VLA is stateless across episodes, so nothing else happens;
-- an exception answers that one connection with a text frame carrying the traceback, then a
-  close with code 1011 (the protocol); the server keeps serving every other connection.
+- an exception answers that one connection with a text frame carrying the traceback (or only its
+  last line, with ``WireLimits(tracebacks=False)``), then a close with code 1011 (the protocol);
+  the server keeps serving every other connection.
 
 Run it in a background thread (``start()``/``stop()``, or ``with PolicyServer(...) as server:``),
 or blocking with ``serve_forever()`` (what ``vlasteer serve-vla`` does).
@@ -27,14 +33,10 @@ from __future__ import annotations
 
 import collections
 import concurrent.futures
-import hmac
-import http
 import logging
 import queue
 import threading
 import time
-import traceback
-from collections.abc import Callable
 from dataclasses import dataclass
 from dataclasses import field
 from typing import Any
@@ -46,13 +48,17 @@ import websockets.sync.server
 from vlasteer.errors import ConfigError
 from vlasteer.errors import VlasteerError
 from vlasteer.vla import VLA
+from vlasteer.vla import VLAError
 from vlasteer.vlas.openpi import protocol
+from vlasteer.vlas.openpi.ws_server import WebsocketServer
 
 logger = logging.getLogger(__name__)
 
+_INT64 = np.iinfo(np.int64)
+
 
 class RequestError(VlasteerError):
-    """A request the server cannot use (not msgpack, not a dict, no prompt)."""
+    """A request the server cannot use (not msgpack, not a dict, no prompt, over a limit, not finite)."""
 
 
 @dataclass
@@ -77,34 +83,49 @@ class _Result:
 
 
 def parse_frame(message: bytes | str) -> dict[str, Any]:
-    """One binary frame -> the request dict it carries."""
+    """One binary frame -> the request dict it carries (numeric arrays only; see ``protocol.unpackb``)."""
     if isinstance(message, str):
         raise RequestError("expected a binary msgpack frame, got a text frame")
     try:
         request = protocol.unpackb(message)
-    except Exception as err:
-        raise RequestError(f"request is not msgpack-numpy: {type(err).__name__}: {err}") from None
+    except protocol.FrameError as err:
+        raise RequestError(f"request is not msgpack-numpy: {err}") from None
     if not isinstance(request, dict):
         raise RequestError(f"request must be a msgpack dict, got {type(request).__name__}")
     return request
 
 
-def decode_request(request: dict[str, Any]) -> tuple[dict[str, np.ndarray], str, int | None]:
-    """A request dict -> (observation with a batch axis of 1, prompt, noise seed or None)."""
+def decode_request(
+    request: dict[str, Any], limits: protocol.WireLimits | None = None
+) -> tuple[dict[str, np.ndarray], str, int | None]:
+    """A request dict -> (observation with a batch axis of 1, prompt, noise seed or None).
+
+    Everything that can be checked on one row is checked here, before the row can join a batch.
+    """
+    limits = limits or protocol.WireLimits()
     prompt = request.get("prompt")
     if not isinstance(prompt, str):
-        raise RequestError(f"request needs a string 'prompt'; it has keys {sorted(map(str, request))}")
+        raise RequestError(f"request needs a string 'prompt'; it has keys {sorted(map(str, request))[:20]}")
     seed = request.get(protocol.SEED_KEY)
-    if seed is not None and not isinstance(seed, (int, np.integer)):
-        raise RequestError(f"'noise_seed' must be an integer, got {type(seed).__name__}")
+    if seed is not None:
+        if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)):
+            raise RequestError(f"'noise_seed' must be an integer, got {type(seed).__name__}")
+        if not _INT64.min <= int(seed) <= _INT64.max:
+            raise RequestError(f"'noise_seed' must fit in int64 [-2**63, 2**63 - 1], got {int(seed)}")
+    try:
+        protocol.check_prompt(request, limits)
+        protocol.check_finite(request)
+    except protocol.FrameError as err:
+        raise RequestError(str(err)) from None
     observation = {}
     for key, value in request.items():
         if key in ("prompt", protocol.SEED_KEY):
             continue
+        # Anything but numbers (strings, lists, nested maps) is ignored, never copied.
         if isinstance(value, (np.ndarray, np.generic, int, float)):
-            observation[str(key)] = np.asarray(value)[None]
+            observation[str(key)] = np.asarray(value)[None]  # a view: nothing is copied yet
     if not observation:
-        raise RequestError(f"request has no observation arrays; it has keys {sorted(map(str, request))}")
+        raise RequestError(f"request has no observation arrays; it has keys {sorted(map(str, request))[:20]}")
     return observation, prompt, None if seed is None else int(seed)
 
 
@@ -180,17 +201,22 @@ class _Batcher:
     def _infer(self, group: list[_Pending]) -> None:
         started = time.perf_counter()
         try:
-            observation = {k: np.concatenate([p.observation[k] for p in group]) for k in group[0].observation}
+            if len(group) == 1:  # the row's arrays are already (1, ...) views: no copy
+                observation = group[0].observation
+            else:
+                observation = {
+                    k: np.concatenate([p.observation[k] for p in group]) for k in group[0].observation
+                }
             seeds = (
                 None
                 if group[0].noise_seed is None
                 else np.array([p.noise_seed for p in group], dtype=np.int64)
             )
             actions = np.asarray(self._vla.infer(observation, [p.prompt for p in group], seeds))
-            if actions.ndim != 3 or actions.shape[0] != len(group):
-                raise RuntimeError(
-                    f"the served VLA returned actions of shape {actions.shape} for {len(group)} observations; "
-                    "VLA.infer must return (B, H, A)"
+            if actions.ndim != 3 or actions.shape[0] != len(group) or actions.dtype.kind not in "iuf":
+                raise VLAError(
+                    f"the served VLA returned {actions.dtype} actions of shape {actions.shape} for "
+                    f"{len(group)} observations; VLA.infer must return numbers of shape (B, H, A)"
                 )
         except Exception as err:
             if len(group) > 1:  # isolate the bad request: its neighbours deserve their answers
@@ -201,14 +227,25 @@ class _Batcher:
             return
         infer_ms = (time.perf_counter() - started) * 1000.0
         self.batch_sizes.append(len(group))
-        for row, pending in zip(actions, group, strict=True):
+        finite = np.isfinite(actions).all(axis=(1, 2))
+        for row, ok, pending in zip(actions, finite, group, strict=True):
+            if not ok:  # a robot must never receive NaN: the VLA failed on this row
+                pending.future.set_exception(
+                    VLAError(
+                        "the served VLA returned NaN or infinite actions for this request; "
+                        "check the observation's values (are they in the range the VLA was trained on?)"
+                    )
+                )
+                continue
             pending.future.set_result(
                 _Result(row, infer_ms, (started - pending.enqueued) * 1000.0, len(group))
             )
 
 
-class PolicyServer:
+class PolicyServer(WebsocketServer):
     """Serves ``vla`` on ``ws://host:port``; ``port=0`` picks a free port (read ``.port`` after ``start``)."""
+
+    kind = "openpi-server"
 
     def __init__(
         self,
@@ -220,21 +257,18 @@ class PolicyServer:
         max_batch: int = 32,
         batch_wait_ms: float = 1.0,
         metadata: dict[str, Any] | None = None,
+        limits: protocol.WireLimits | None = None,
     ) -> None:
         if max_batch < 1:
             raise ConfigError(f"max_batch must be at least 1, got {max_batch}")
         if batch_wait_ms < 0:
             raise ConfigError(f"batch_wait_ms must be >= 0, got {batch_wait_ms}")
-        if not 0 <= port <= 65535:
-            raise ConfigError(f"port must be between 0 and 65535, got {port}")
         if not isinstance(vla, VLA):
             raise ConfigError(
                 f"{type(vla).__name__} is not a VLA: it needs a `metadata` property and `infer`"
             )
+        super().__init__(host, port, api_key=api_key, limits=limits)
         self._vla = vla
-        self._host = host
-        self._requested_port = port
-        self._api_key = api_key or None
         self._max_batch = max_batch
         self._batch_wait_ms = batch_wait_ms
         meta = vla.metadata
@@ -247,111 +281,25 @@ class PolicyServer:
             protocol.SEED_CAPABILITY: True,
             **(metadata or {}),
         }
-        self._server: websockets.sync.server.Server | None = None
         self._batcher: _Batcher | None = None
-        self._thread: threading.Thread | None = None
         self._count_lock = threading.Lock()
-        self._closing = threading.Event()
-
-    # -- lifecycle ---------------------------------------------------------------------------
-
-    @property
-    def port(self) -> int:
-        if self._server is None:
-            return self._requested_port
-        return int(self._server.socket.getsockname()[1])
-
-    @property
-    def url(self) -> str:
-        host = f"[{self._host}]" if ":" in self._host else self._host
-        return f"ws://{host}:{self.port}"
 
     @property
     def batch_sizes(self) -> list[int]:
         """Rows in each ``VLA.infer`` call so far (how well micro-batching is working)."""
         return list(self._batcher.batch_sizes) if self._batcher else []
 
-    def _bind(self) -> None:
-        if self._server is not None:
-            raise VlasteerError("this server is already running; stop() it first")
-        self._closing.clear()
+    def _on_start(self) -> None:
         self._batcher = _Batcher(self._vla, self._max_batch, self._batch_wait_ms)
         self._batcher.start()
-        try:
-            self._server = websockets.sync.server.serve(
-                self._handle,
-                self._host,
-                self._requested_port,
-                process_request=self._process_request,
-                **protocol.SOCKET_OPTIONS,
-            )
-        except OSError as err:
-            self._batcher.stop()
-            self._batcher = None
-            raise VlasteerError(
-                f"cannot listen on {self._host}:{self._requested_port}: {err.strerror or err}. "
-                "Is another server on that port? Pass --port or stop the other one."
-            ) from None
-        logger.info("serving %s on %s", type(self._vla).__name__, self.url)
+        logger.info("serving %s on %s:%s", type(self._vla).__name__, self.host, self._requested_port)
 
-    def start(self) -> PolicyServer:
-        """Listen and serve in a background thread; returns once the port is bound."""
-        self._bind()
-        assert self._server is not None
-        self._thread = threading.Thread(
-            target=self._server.serve_forever, name="vlasteer-openpi-server", daemon=True
-        )
-        self._thread.start()
-        return self
-
-    def serve_forever(self, on_ready: Callable[[PolicyServer], None] | None = None) -> None:
-        """Listen and serve in this thread until Ctrl-C (or ``stop()`` from another thread).
-
-        ``on_ready(server)`` runs once the port is bound (``port=0`` is resolved by then).
-        """
-        self._bind()
-        assert self._server is not None
-        try:
-            if on_ready is not None:
-                on_ready(self)
-            self._server.serve_forever()
-        except KeyboardInterrupt:
-            logger.info("interrupted; shutting down")
-        finally:
-            self.stop()
-
-    def stop(self) -> None:
-        """Close the listening socket and every connection, and stop the inference thread."""
-        self._closing.set()
-        server, self._server = self._server, None
-        if server is not None:
-            server.shutdown()
-        if self._thread is not None and self._thread is not threading.current_thread():
-            self._thread.join(timeout=10.0)
-        self._thread = None
+    def _on_stop(self) -> None:
         if self._batcher is not None:
             self._batcher.stop()
             self._batcher = None
 
-    def __enter__(self) -> PolicyServer:
-        return self.start()
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
-
     # -- protocol ----------------------------------------------------------------------------
-
-    def _process_request(self, connection: Any, request: Any) -> Any:
-        if request.path == protocol.HEALTH_PATH:
-            return connection.respond(http.HTTPStatus.OK, "OK\n")
-        if self._api_key is not None:
-            given = request.headers.get("Authorization", "")
-            if not hmac.compare_digest(given.encode(), f"Api-Key {self._api_key}".encode()):
-                return connection.respond(
-                    http.HTTPStatus.UNAUTHORIZED,
-                    "missing or wrong API key: send 'Authorization: Api-Key <key>'\n",
-                )
-        return None
 
     def _handle(self, connection: websockets.sync.server.ServerConnection) -> None:
         peer = connection.remote_address
@@ -373,15 +321,12 @@ class PolicyServer:
                 prev_total_ms = (time.perf_counter() - started) * 1000.0
         except websockets.ConnectionClosed:
             logger.info("connection from %s closed", peer)
-        except Exception:
-            logger.exception("error while serving %s; sent the traceback and closed that connection", peer)
-            try:
-                connection.send(traceback.format_exc())
-                connection.close(
-                    code=protocol.ERROR_CLOSE_CODE, reason="internal error; traceback in previous frame"
-                )
-            except websockets.ConnectionClosed:
-                pass
+        except Exception as err:
+            if isinstance(err, RequestError):  # the client's mistake: one line in our log is enough
+                logger.warning("bad request from %s: %s; sent the error and closed", peer, err)
+            else:
+                logger.exception("error while serving %s; sent the error and closed that connection", peer)
+            self.send_error(connection, self.error_text(err))
         finally:
             if batcher is not None:
                 with self._count_lock:
@@ -392,8 +337,8 @@ class PolicyServer:
         request = parse_frame(message)
         if protocol.CONTROL_KEY in request:
             # Episode markers some openpi forks' clients send; there is no per-episode state here.
-            return {"__ack__": str(request[protocol.CONTROL_KEY])}
-        observation, prompt, seed = decode_request(request)
+            return {"__ack__": str(request[protocol.CONTROL_KEY])[:100]}
+        observation, prompt, seed = decode_request(request, self.limits)
         batcher = self._batcher
         if batcher is None:
             raise RuntimeError("server is shutting down")
@@ -403,7 +348,7 @@ class PolicyServer:
                 result: _Result = future.result(timeout=0.2)
                 break
             except concurrent.futures.TimeoutError:
-                if self._closing.is_set() or batcher.stopping:
+                if self.closing or batcher.stopping:
                     raise RuntimeError("server is shutting down") from None
         return {
             "actions": np.ascontiguousarray(result.actions),
