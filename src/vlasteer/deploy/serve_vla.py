@@ -16,11 +16,13 @@ import logging
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
+from dataclasses import field
 
 from vlasteer.config import parse
 from vlasteer.errors import ConfigError
 from vlasteer.errors import VlasteerError
 from vlasteer.vla import VLA
+from vlasteer.vlas.openpi.protocol import WireLimits
 
 
 @dataclass(frozen=True)
@@ -41,6 +43,10 @@ class ServeVLAConfig:
     """Most requests stacked into one VLA call (micro-batching across connections)."""
     batch_wait_ms: float = 1.0
     """How long the first request of a micro-batch waits for others to join."""
+    text_cache_mb: float = 64.0
+    """The built-in VLA's prompt-embedding cache, capped in MiB (one entry is the prompt plus 1.5 KiB)."""
+    wire: WireLimits = field(default_factory=WireLimits)
+    """Limits on what one request may carry (frame size, prompt length) and the error detail sent."""
 
     def __post_init__(self) -> None:
         if self.vla != "builtin" and ":" not in self.vla:
@@ -51,10 +57,12 @@ class ServeVLAConfig:
             raise ConfigError(f"max_batch must be at least 1, got {self.max_batch}")
         if self.batch_wait_ms < 0:
             raise ConfigError(f"batch_wait_ms must be >= 0, got {self.batch_wait_ms}")
+        if not self.text_cache_mb >= 0:
+            raise ConfigError(f"text_cache_mb must be >= 0 MiB, got {self.text_cache_mb}")
 
 
-def load_vla(spec: str, checkpoint: str | None = None) -> VLA:
-    """``builtin`` or ``module:factory`` -> a VLA instance."""
+def load_vla(spec: str, checkpoint: str | None = None, *, text_cache_mb: float | None = None) -> VLA:
+    """``builtin`` or ``module:factory`` -> a VLA instance (``text_cache_mb`` caps the built-in's prompt cache)."""
     if spec == "builtin":
         try:
             from vlasteer.vlas.builtin import load_builtin_vla
@@ -62,7 +70,10 @@ def load_vla(spec: str, checkpoint: str | None = None) -> VLA:
             raise VlasteerError(
                 f"the built-in VLA cannot be imported ({err}); serve another one with --vla module:factory"
             ) from None
-        return load_builtin_vla(checkpoint)
+        vla = load_builtin_vla(checkpoint)
+        if text_cache_mb is not None:
+            vla.encoder.max_cache_bytes = int(text_cache_mb * 2**20)
+        return vla
     module_name, _, attr = spec.partition(":")
     try:
         factory = getattr(importlib.import_module(module_name), attr)
@@ -84,12 +95,13 @@ def build_server(cfg: ServeVLAConfig):
 
     api_key = cfg.api_key or os.environ.get("VLASTEER_API_KEY") or None
     return PolicyServer(
-        load_vla(cfg.vla, cfg.checkpoint),
+        load_vla(cfg.vla, cfg.checkpoint, text_cache_mb=cfg.text_cache_mb),
         cfg.host,
         cfg.port,
         api_key=api_key,
         max_batch=cfg.max_batch,
         batch_wait_ms=cfg.batch_wait_ms,
+        limits=cfg.wire,
     )
 
 

@@ -31,3 +31,31 @@ def test_prompts_must_be_a_list_of_strings() -> None:
     with pytest.raises(VlasteerError, match="prompt 1"):
         enc.encode(["ok", 3])
     assert enc.encode([]).shape == (0, EMBED_DIM)
+
+
+class _CountingModel:
+    """Stands in for MiniLM: a deterministic unit vector per string, and a count of strings embedded."""
+
+    def __init__(self) -> None:
+        self.embedded = 0
+
+    def encode(self, prompts, **_: object) -> np.ndarray:
+        self.embedded += len(prompts)
+        out = np.stack([np.random.default_rng(len(p)).normal(size=EMBED_DIM) for p in prompts])
+        return (out / np.linalg.norm(out, axis=1, keepdims=True)).astype(np.float32)
+
+
+def test_the_cache_is_capped_in_bytes_and_keeps_the_recently_used() -> None:
+    from vlasteer.vlas.builtin.text import PromptEncoder
+
+    enc = PromptEncoder(max_cache_bytes=200_000)
+    enc._model = model = _CountingModel()  # no MiniLM needed to test the cache
+    hot = "pick up the red cube"
+    for n in range(1, 40):  # 39 distinct ~10-40 kB prompts, as a hostile client would send
+        enc.encode([hot, "x" * (1000 * n)])
+        assert enc.cache_bytes <= 200_000
+    assert model.embedded == 1 + 39  # the hot prompt stayed cached: it was used every time
+    huge = "y" * 100_000  # one entry over the cap is embedded but never cached
+    np.testing.assert_array_equal(enc.encode([huge])[0], _CountingModel().encode([huge])[0])
+    assert huge not in enc._cache
+    assert enc.cache_bytes <= 200_000

@@ -8,6 +8,7 @@ encoder returns for that string), it holds no behaviour.
 
 from __future__ import annotations
 
+import collections
 import threading
 from collections.abc import Sequence
 
@@ -26,11 +27,14 @@ class PromptEncoder:
     constructing an encoder is free.
     """
 
-    def __init__(self, device: str = "cpu", max_cache: int = 100_000) -> None:
+    def __init__(self, device: str = "cpu", max_cache: int = 100_000, max_cache_bytes: int = 64 * 2**20) -> None:
         self.device = device
         self.max_cache = max_cache
+        self.max_cache_bytes = max_cache_bytes
+        """Cap on the cache's size: prompts are client input, so entries alone do not bound memory."""
         self._model = None
-        self._cache: dict[str, np.ndarray] = {}
+        self._cache: collections.OrderedDict[str, np.ndarray] = collections.OrderedDict()
+        self._cache_bytes = 0
         self._lock = threading.Lock()
 
     def _load(self):
@@ -63,13 +67,40 @@ class PromptEncoder:
                     normalize_embeddings=True,
                     show_progress_bar=False,
                 )
-                if len(self._cache) + len(missing) > self.max_cache:
-                    self._cache.clear()
-                for p, v in zip(missing, vectors, strict=True):
-                    self._cache[p] = np.asarray(v, dtype=np.float32)
-            if not prompts:
-                return np.zeros((0, EMBED_DIM), np.float32)
-            return np.stack([self._cache[p] for p in prompts])
+                found = {p: np.asarray(v, dtype=np.float32) for p, v in zip(missing, vectors, strict=True)}
+            else:
+                found = {}
+            for p in prompts:  # least recently used first out
+                if p in self._cache:
+                    self._cache.move_to_end(p)
+            out = (
+                np.stack([found[p] if p in found else self._cache[p] for p in prompts])
+                if prompts
+                else np.zeros((0, EMBED_DIM), np.float32)
+            )
+            for p, v in found.items():
+                self._remember(p, v)
+            return out
+
+    @staticmethod
+    def _entry_bytes(prompt: str, vector: np.ndarray) -> int:
+        return len(prompt) * 4 + vector.nbytes  # a str holds at most 4 bytes per character
+
+    def _remember(self, prompt: str, vector: np.ndarray) -> None:
+        """Cache one embedding, evicting the oldest entries past ``max_cache`` or ``max_cache_bytes``."""
+        size = self._entry_bytes(prompt, vector)
+        if size > self.max_cache_bytes or self.max_cache < 1:
+            return
+        self._cache[prompt] = vector
+        self._cache_bytes += size
+        while len(self._cache) > self.max_cache or self._cache_bytes > self.max_cache_bytes:
+            old, old_vector = self._cache.popitem(last=False)
+            self._cache_bytes -= self._entry_bytes(old, old_vector)
+
+    @property
+    def cache_bytes(self) -> int:
+        """Bytes the cache accounts for now (at most ``max_cache_bytes``)."""
+        return self._cache_bytes
 
 
 _SHARED: dict[str, PromptEncoder] = {}
