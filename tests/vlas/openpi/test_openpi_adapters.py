@@ -12,6 +12,7 @@ from vlasteer.vlas.openpi import LiberoAdapter
 from vlasteer.vlas.openpi import TabletopAdapter
 from vlasteer.vlas.openpi import clean_prompt
 from vlasteer.vlas.openpi import get_adapter
+from vlasteer.vlas.openpi import make_tabletop_example
 from vlasteer.vlas.openpi.adapters import libero_state
 from vlasteer.vlas.openpi.adapters import quat_to_axis_angle
 
@@ -147,6 +148,23 @@ def test_tabletop_adapter_is_identity():
     for i, request in enumerate(requests):
         for key, value in obs.items():
             np.testing.assert_array_equal(request[key], value[i])
+
+
+def test_tabletop_example_has_the_benchmark_observation_format():
+    # The example stands in for a real observation (warm-up requests, probing serve-vla), so its
+    # keys, shapes and dtypes must be the tabletop env's own, not a guess.
+    from vlasteer.environment import EpisodeSpec
+    from vlasteer.envs.tabletop import TASKS
+    from vlasteer.envs.tabletop import TabletopEnv
+
+    env = TabletopEnv(num_envs=2)
+    env.reset([EpisodeSpec(task=next(iter(TASKS)), seed=i) for i in range(2)])
+    real = env.observe()
+    example = make_tabletop_example(batch_size=2)
+    assert set(example) == set(real)
+    for key, value in real.items():
+        assert (example[key].shape, example[key].dtype) == (value.shape, value.dtype), key
+    assert make_tabletop_example(state_dim=4, image_size=16)["state"].shape == (1, 4)
 
 
 def test_prompts_are_cleaned_like_pi05():

@@ -27,7 +27,9 @@ class PromptEncoder:
     constructing an encoder is free.
     """
 
-    def __init__(self, device: str = "cpu", max_cache: int = 100_000, max_cache_bytes: int = 64 * 2**20) -> None:
+    def __init__(
+        self, device: str = "cpu", max_cache: int = 100_000, max_cache_bytes: int = 64 * 2**20
+    ) -> None:
         self.device = device
         self.max_cache = max_cache
         self.max_cache_bytes = max_cache_bytes

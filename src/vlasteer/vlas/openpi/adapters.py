@@ -386,9 +386,18 @@ class TabletopAdapter:
 
 
 def make_tabletop_example(
-    batch_size: int = 1, seed: int = 0, *, image_size: int = 64, state_dim: int = 8
+    batch_size: int = 1, seed: int = 0, *, image_size: int | None = None, state_dim: int | None = None
 ) -> Observation:
-    """A fake batched tabletop observation in the built-in environment's format."""
+    """A fake batched tabletop observation in the built-in environment's format.
+
+    Sizes default to the benchmark's own (``TabletopConfig().image_size``, ``STATE_DIM``), so the
+    example is always what ``vlasteer serve-vla`` with the built-in VLA accepts.
+    """
+    from vlasteer.envs.tabletop.env import STATE_DIM
+    from vlasteer.envs.tabletop.env import TabletopConfig
+
+    image_size = TabletopConfig().image_size if image_size is None else image_size
+    state_dim = STATE_DIM if state_dim is None else state_dim
     rng = np.random.default_rng(seed)
     return {
         "agent_image": rng.integers(0, 256, (batch_size, image_size, image_size, 3), dtype=np.uint8),
