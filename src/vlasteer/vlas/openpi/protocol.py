@@ -15,7 +15,7 @@ its object hook from whatever dtype the peer names, so an object (``|O``) array 
 pointers exists before any caller can look at it, and ``np.void(N)`` allocates N bytes from a
 60-byte frame. ``unpackb`` here checks the dtype kind (bool, int, uint, float only), the shape and
 the byte count against the data before it constructs anything, and caps msgpack's containers,
-whose headers make the C unpacker pre-allocate. On valid frames it decodes and encodes exactly as
+whose headers make the C unpacker reserve memory before reading them. On valid frames it decodes and encodes exactly as
 openpi does, byte for byte: ``tests/vlas/openpi/test_protocol.py`` checks it against
 ``openpi_client.msgpack_numpy``, so the tests, not a shared import, keep us from drifting.
 
@@ -52,8 +52,9 @@ SOCKET_OPTIONS: dict[str, Any] = {"compression": None, "max_size": None}
 NUMERIC_KINDS = frozenset("biuf")
 """dtype kinds an array or scalar may have on the wire: bool, signed and unsigned int, float."""
 MAX_CONTAINER_LEN = 1024
-"""Most entries in one msgpack list or map. The C unpacker allocates a header's claimed length before
-reading it, so without a cap a few bytes of nested headers would cost gigabytes. Arrays travel as
+"""Most entries in one msgpack list or map. The C unpacker reserves a header's claimed length before
+reading it, so without a cap a 64 MiB frame of nested headers could reserve hundreds of GiB of address
+space (mostly untouched zero pages, but a strict overcommit policy would refuse it). Arrays travel as
 bytes, so no openpi frame comes near this."""
 _MAX_DTYPE_CHARS = 16  # the longest dtype spelling numpy accepts for a numeric kind is ~11 ("complex128")
 _MAX_NDIM = 32  # numpy 1.x's limit; a longer shape is refused before numpy sees it
