@@ -137,7 +137,7 @@ def test_dtype_spellings_are_bounded():
 
 
 def test_nested_container_headers_cannot_make_the_unpacker_allocate():
-    # Each header claims 65535 entries; msgpack would pre-allocate every level's list.
+    # Each header claims 65535 entries; msgpack would reserve every level's list before reading it.
     frame = (b"\xdc\xff\xff") * 1000
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     with pytest.raises(FrameError, match="not msgpack"):

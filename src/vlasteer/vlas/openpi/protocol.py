@@ -15,8 +15,8 @@ its object hook from whatever dtype the peer names, so an object (``|O``) array 
 pointers exists before any caller can look at it, and ``np.void(N)`` allocates N bytes from a
 60-byte frame. ``unpackb`` here checks the dtype kind (bool, int, uint, float only), the shape and
 the byte count against the data before it constructs anything, and caps msgpack's containers,
-whose headers make the C unpacker reserve memory before reading them. On valid frames it decodes and encodes exactly as
-openpi does, byte for byte: ``tests/vlas/openpi/test_protocol.py`` checks it against
+whose headers make the C unpacker reserve memory before reading them. On valid frames it decodes
+and encodes exactly as openpi does, byte for byte: ``tests/vlas/openpi/test_protocol.py`` checks it against
 ``openpi_client.msgpack_numpy``, so the tests, not a shared import, keep us from drifting.
 
 One extension, invisible to openpi: a server whose metadata has ``accepts_noise_seed: True``
