@@ -39,6 +39,7 @@ ROOT = HERE.parents[2]
         ({"port": 70000}, "port"),
         ({"max_batch": 0}, "max_batch"),
         ({"batch_wait_ms": -1.0}, "batch_wait_ms"),
+        ({"text_cache_mb": -1.0}, "text_cache_mb"),
     ],
 )
 def test_bad_config_names_the_field(overrides, message):
@@ -64,6 +65,22 @@ def test_build_server_uses_the_api_key_from_the_environment(monkeypatch):
         config = OpenPIClientConfig(url=server.url, adapter="tabletop", api_key="from-env")
         with OpenPIVLA(config) as client:
             assert client.infer(tabletop_obs(2), ["a", "b"]).shape == (2, H, A)
+
+
+def test_wire_flags_reach_the_server():
+    from vlasteer.config import parse
+
+    argv = ["--vla", "openpi_fakes:make_fake_vla", "--port", "0", "--wire.max-prompt-chars", "10"]
+    cfg = parse(
+        ServeVLAConfig, [*argv, "--wire.no-tracebacks", "--wire.max-frame-mb", "2"], prog="x", description=""
+    )
+    with build_server(cfg) as server:
+        assert (server.limits.max_prompt_chars, server.limits.max_frame_bytes) == (10, 2 * 2**20)
+        config = OpenPIClientConfig(url=server.url, adapter="tabletop", max_reconnects=0)
+        with OpenPIVLA(config) as client, pytest.raises(VLAError) as info:
+            client.infer(tabletop_obs(1), ["a prompt of 25 characters"])
+        assert "prompt has 25 characters; the limit is 10 (--wire.max-prompt-chars)" in str(info.value)
+        assert "Traceback" not in str(info.value)
 
 
 def _as_from_a_shell() -> None:
