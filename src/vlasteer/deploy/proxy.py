@@ -341,7 +341,7 @@ class SteeringProxy(WebsocketServer):
             return len(self._opened)
 
     def _on_start(self) -> None:
-        logger.info("steering proxy on %s:%s -> %s", self.host, self._requested_port, self.upstream_url)
+        logger.info("steering proxy forwarding to %s", self.upstream_url)
 
     def _on_stop(self) -> None:
         with self._opened_lock:

@@ -292,7 +292,7 @@ class PolicyServer(WebsocketServer):
     def _on_start(self) -> None:
         self._batcher = _Batcher(self._vla, self._max_batch, self._batch_wait_ms)
         self._batcher.start()
-        logger.info("serving %s on %s:%s", type(self._vla).__name__, self.host, self._requested_port)
+        logger.info("serving %s", type(self._vla).__name__)
 
     def _on_stop(self) -> None:
         if self._batcher is not None:

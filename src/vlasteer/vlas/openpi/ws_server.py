@@ -118,6 +118,7 @@ class WebsocketServer:
                 f"cannot listen on {self.host}:{self._requested_port}: {err.strerror or err}. "
                 "Is another server on that port? Pass --port or stop the other one."
             ) from None
+        logger.info("%s listening on %s", self.kind, self.url)
 
     def start(self: Self) -> Self:
         """Listen and serve in a background thread; returns once the port is bound."""
