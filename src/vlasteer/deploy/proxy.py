@@ -446,7 +446,9 @@ class SteeringProxy(WebsocketServer):
         with self._opened_lock:
             opened = self._opened.pop(connection, None)
         if opened is None:  # the handshake raced a shutdown
-            connection.close(code=protocol.ERROR_CLOSE_CODE, reason="upstream not connected")
+            self.send_error(
+                connection, "vlasteer proxy: shutting down; no upstream connection for this client"
+            )
             return
         upstream, metadata, _ = opened
         cid = next(self._ids)
