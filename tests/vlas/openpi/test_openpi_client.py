@@ -8,6 +8,7 @@ from __future__ import annotations
 import threading
 import time
 
+import msgpack
 import numpy as np
 import pytest
 import websockets.sync.server
@@ -144,6 +145,13 @@ def test_server_recovering_after_a_drop_answers_the_retried_request():
     ("reply", "message"),
     [
         (b"\xc1\xc1 garbage", "not msgpack"),
+        # a hostile server's object array of pointers: refused by the codec, never built
+        (
+            msgpack.packb(
+                {"actions": {b"__ndarray__": True, b"data": b"A" * 8, b"dtype": "|O", b"shape": [1]}}
+            ),
+            "not msgpack-numpy.*kind 'O'",
+        ),
         ([1, 2], "expected a dict"),
         ({"action": np.zeros((H, A))}, "without 'actions'"),
         ({"actions": np.zeros(H)}, r"shape \(10,\)"),

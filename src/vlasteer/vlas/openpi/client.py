@@ -163,7 +163,7 @@ class _Connection:
         except Exception as err:
             ws.close()
             raise VLAError(
-                f"openpi server at {self._client.url} sent metadata that is not msgpack ({type(err).__name__}: {err})"
+                f"openpi server at {self._client.url} sent metadata that is not msgpack-numpy ({err})"
             ) from None
         if not isinstance(metadata, dict):
             ws.close()
@@ -252,9 +252,7 @@ def _decode_reply(reply: bytes, url: str) -> dict[str, Any]:
     try:
         result = protocol.unpackb(reply)
     except Exception as err:
-        raise VLAError(
-            f"openpi server at {url} sent a reply that is not msgpack ({type(err).__name__}: {err})"
-        ) from None
+        raise VLAError(f"openpi server at {url} sent a reply that is not msgpack-numpy ({err})") from None
     if not isinstance(result, dict):
         raise VLAError(
             f"openpi server at {url} sent a reply of type {type(result).__name__}; expected a dict with 'actions'"
