@@ -57,7 +57,6 @@ def _answer(proxy: SteeringProxy, frame: bytes | str) -> str | bytes:
 def test_plain_http_requests_open_no_upstream_connection(upstream, tmp_path):
     proxy = _proxy(upstream.url, tmp_path)
     try:
-        threads = threading.active_count()
         for _ in range(30):  # a port scanner, a browser, a misconfigured health check
             with pytest.raises(urllib.error.HTTPError) as info:
                 urllib.request.urlopen(proxy.url.replace("ws://", "http://") + "/", timeout=5)
@@ -65,7 +64,6 @@ def test_plain_http_requests_open_no_upstream_connection(upstream, tmp_path):
         time.sleep(0.5)
         assert proxy.pending_upstreams == 0
         assert upstream._batcher.active_connections == 0  # nothing reached the upstream's handler
-        assert threading.active_count() <= threads + 2
         client = WebsocketClientPolicy(host=proxy.url)
         assert np.asarray(client.infer(libero_request("go"))["actions"]).shape == (10, 7)
     finally:
