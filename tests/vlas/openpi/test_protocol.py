@@ -117,10 +117,10 @@ def test_array_shape_and_byte_count_are_checked_against_the_data(data, shape, me
         (300, "|i1", "out of range"),
         (-1, "<u8", "out of range"),
         (2**63, "<i8", "out of range"),
-        ("1", "<i4", "needs a int"),
-        (1.5, "<i4", "needs a int"),
-        (1, "|b1", "needs a bool"),
-        (b"\x00" * 8, "<f8", "needs a float"),
+        ("1", "<i4", "needs a Python int"),
+        (1.5, "<i4", "needs a Python int"),
+        (1, "|b1", "needs a Python bool"),
+        (b"\x00" * 8, "<f8", "needs a Python float"),
     ],
 )
 def test_scalars_need_a_value_of_their_kind(data, dtype, message):

@@ -141,7 +141,7 @@ def _npgeneric(obj: dict) -> np.generic:
     data = obj.get(b"data")
     if type(data) not in _SCALAR_TYPES[dtype.kind]:
         raise FrameError(
-            f"a {dtype.str} scalar needs a {_SCALAR_TYPES[dtype.kind][0].__name__}, got {type(data).__name__}"
+            f"a {dtype.str} scalar needs a Python {_SCALAR_TYPES[dtype.kind][0].__name__}, got {type(data).__name__}"
         )
     if dtype.kind in "iu":
         info = np.iinfo(dtype)
