@@ -56,7 +56,7 @@ MAX_CONTAINER_LEN = 1024
 reading it, so without a cap a 64 MiB frame of nested headers could reserve hundreds of GiB of address
 space (mostly untouched zero pages, but a strict overcommit policy would refuse it). Arrays travel as
 bytes, so no openpi frame comes near this."""
-_MAX_DTYPE_CHARS = 16  # the longest dtype spelling numpy accepts for a numeric kind is ~11 ("complex128")
+_MAX_DTYPE_CHARS = 16  # numeric dtype spellings are short: "<f4", "float32", "longdouble" (10)
 _MAX_NDIM = 32  # numpy 1.x's limit; a longer shape is refused before numpy sees it
 
 
