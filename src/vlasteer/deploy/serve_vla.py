@@ -73,6 +73,9 @@ def load_vla(spec: str, checkpoint: str | None = None, *, text_cache_mb: float |
         vla = load_builtin_vla(checkpoint)
         if text_cache_mb is not None:
             vla.encoder.max_cache_bytes = int(text_cache_mb * 2**20)
+        # Load the sentence encoder now, not inside the first request: that takes seconds, and a
+        # robot's first request (and its client's timeout) should not pay for it.
+        vla.encoder.encode(["warm up"])
         return vla
     module_name, _, attr = spec.partition(":")
     try:

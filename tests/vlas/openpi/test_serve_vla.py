@@ -160,14 +160,18 @@ def test_serves_the_builtin_vla_end_to_end():
     obs = _tabletop_observation(batch=2)
     vla = _builtin_vla(state_dim=obs["state"].shape[1])
     meta = vla.metadata
-    with PolicyServer(vla, port=0) as server:
-        with OpenPIVLA(OpenPIClientConfig(url=server.url, adapter="tabletop")) as client:
-            assert client.metadata == meta
-            seeds = np.array([3, 4])
-            prompts = ["pick up the red cube", "put the cube in the basket"]
-            remote = client.infer(obs, prompts, seeds)
-            again = client.infer(obs, prompts, seeds)
-        local = vla.infer(obs, prompts, seeds)
+    seeds = np.array([3, 4])
+    prompts = ["pick up the red cube", "put the cube in the basket"]
+    # In-process first: it loads MiniLM (40 s on a loaded 2-core box), which must not count against
+    # the client's 30 s request timeout.
+    local = vla.infer(obs, prompts, seeds)
+    with (
+        PolicyServer(vla, port=0) as server,
+        OpenPIVLA(OpenPIClientConfig(url=server.url, adapter="tabletop")) as client,
+    ):
+        assert client.metadata == meta
+        remote = client.infer(obs, prompts, seeds)
+        again = client.infer(obs, prompts, seeds)
     assert remote.shape == (2, meta.action_horizon, meta.action_dim)
     # Seeded sampling is reproducible over the wire. Not bit for bit: the server's micro-batching may
     # group the two requests differently, and the VLA's rows are batch-independent only to float rounding.
