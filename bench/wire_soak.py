@@ -83,7 +83,7 @@ def _start_server(vla: str, port: int, log: Path) -> subprocess.Popen:
         stdout=log.open("w"),
         stderr=subprocess.STDOUT,
     )
-    deadline = time.monotonic() + 120
+    deadline = time.monotonic() + 180  # the built-in VLA loads MiniLM before it listens
     while not check_health(f"127.0.0.1:{port}", timeout_s=0.5):
         if process.poll() is not None or time.monotonic() > deadline:
             process.kill()

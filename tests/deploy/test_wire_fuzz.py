@@ -85,7 +85,7 @@ def _start(args: list[str], port: int, log: Path) -> subprocess.Popen:
         stderr=subprocess.STDOUT,
         preexec_fn=_as_from_a_shell,
     )
-    deadline = time.monotonic() + 90
+    deadline = time.monotonic() + 180  # the built-in VLA loads MiniLM first: 40 s on a loaded 2-core box
     while not check_health(f"127.0.0.1:{port}", timeout_s=0.5):
         if process.poll() is not None or time.monotonic() > deadline:
             process.kill()
