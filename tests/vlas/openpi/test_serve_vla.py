@@ -39,6 +39,7 @@ ROOT = HERE.parents[2]
         ({"port": 70000}, "port"),
         ({"max_batch": 0}, "max_batch"),
         ({"batch_wait_ms": -1.0}, "batch_wait_ms"),
+        ({"text_cache_mb": -1.0}, "text_cache_mb"),
     ],
 )
 def test_bad_config_names_the_field(overrides, message):
@@ -64,6 +65,22 @@ def test_build_server_uses_the_api_key_from_the_environment(monkeypatch):
         config = OpenPIClientConfig(url=server.url, adapter="tabletop", api_key="from-env")
         with OpenPIVLA(config) as client:
             assert client.infer(tabletop_obs(2), ["a", "b"]).shape == (2, H, A)
+
+
+def test_wire_flags_reach_the_server():
+    from vlasteer.config import parse
+
+    argv = ["--vla", "openpi_fakes:make_fake_vla", "--port", "0", "--wire.max-prompt-chars", "10"]
+    cfg = parse(
+        ServeVLAConfig, [*argv, "--wire.no-tracebacks", "--wire.max-frame-mb", "2"], prog="x", description=""
+    )
+    with build_server(cfg) as server:
+        assert (server.limits.max_prompt_chars, server.limits.max_frame_bytes) == (10, 2 * 2**20)
+        config = OpenPIClientConfig(url=server.url, adapter="tabletop", max_reconnects=0)
+        with OpenPIVLA(config) as client, pytest.raises(VLAError) as info:
+            client.infer(tabletop_obs(1), ["a prompt of 25 characters"])
+        assert "prompt has 25 characters; the limit is 10 (--wire.max-prompt-chars)" in str(info.value)
+        assert "Traceback" not in str(info.value)
 
 
 def _as_from_a_shell() -> None:
@@ -143,14 +160,18 @@ def test_serves_the_builtin_vla_end_to_end():
     obs = _tabletop_observation(batch=2)
     vla = _builtin_vla(state_dim=obs["state"].shape[1])
     meta = vla.metadata
-    with PolicyServer(vla, port=0) as server:
-        with OpenPIVLA(OpenPIClientConfig(url=server.url, adapter="tabletop")) as client:
-            assert client.metadata == meta
-            seeds = np.array([3, 4])
-            prompts = ["pick up the red cube", "put the cube in the basket"]
-            remote = client.infer(obs, prompts, seeds)
-            again = client.infer(obs, prompts, seeds)
-        local = vla.infer(obs, prompts, seeds)
+    seeds = np.array([3, 4])
+    prompts = ["pick up the red cube", "put the cube in the basket"]
+    # In-process first: it loads MiniLM (40 s on a loaded 2-core box), which must not count against
+    # the client's 30 s request timeout.
+    local = vla.infer(obs, prompts, seeds)
+    with (
+        PolicyServer(vla, port=0) as server,
+        OpenPIVLA(OpenPIClientConfig(url=server.url, adapter="tabletop")) as client,
+    ):
+        assert client.metadata == meta
+        remote = client.infer(obs, prompts, seeds)
+        again = client.infer(obs, prompts, seeds)
     assert remote.shape == (2, meta.action_horizon, meta.action_dim)
     # Seeded sampling is reproducible over the wire. Not bit for bit: the server's micro-batching may
     # group the two requests differently, and the VLA's rows are batch-independent only to float rounding.
