@@ -140,3 +140,91 @@ def test_paper_defaults():
         200,
         0.2,
     )
+
+
+def _contexts(n_ctx=24, rows=4, d=8, seed=5, learnable=True):
+    """A tiny D_Δ: each context has its own feature centre and one Δ̂ that all its rows share, and its
+    rows are near-identical (the o_0 of one context differ only by a little jitter). With
+    ``learnable`` Δ̂ is a smooth function of the centre; otherwise it is noise unrelated to features."""
+    rng = np.random.default_rng(seed)
+    centres = rng.normal(size=(n_ctx, d))
+    w = rng.normal(size=d) / np.sqrt(d)
+    per_ctx = np.tanh(centres @ w) if learnable else rng.normal(size=n_ctx)
+    x = np.repeat(centres, rows, axis=0) + rng.normal(0, 0.01, size=(n_ctx * rows, d))
+    y = np.repeat(per_ctx, rows)
+    ctx = np.repeat([f"task|ctx{i}" for i in range(n_ctx)], rows)
+    return x.astype(np.float32), y.astype(np.float32), ctx
+
+
+def test_group_split_keeps_every_validation_context_out_of_training():
+    x, y, ctx = _contexts()
+    head = MLPImprovementHead(ImprovementHeadConfig(max_epochs=5))
+    result = head.fit(x, y, groups=ctx)
+    assert result.split == "group"
+    assert result.n_val == 20  # whole contexts of 4 rows until 20 % of 96 rows (≥ 19.2) is reached
+    assert result.n_train + result.n_val == 96
+    # without groups the paper's row split, the shipped head's, is unchanged
+    plain = MLPImprovementHead(ImprovementHeadConfig(max_epochs=5))
+    assert plain.fit(x, y).split == "row"
+    again = MLPImprovementHead(ImprovementHeadConfig(max_epochs=5))
+    assert again.fit(x, y, groups=None) == plain.result
+    assert np.array_equal(again.predict(x), plain.predict(x))
+    # a single group cannot be split by group: rows again
+    assert (
+        MLPImprovementHead(ImprovementHeadConfig(max_epochs=2)).fit(x, y, groups=["one"] * 96).split == "row"
+    )
+    with pytest.raises(VlasteerError, match="one group"):
+        MLPImprovementHead().fit(x, y, groups=ctx[:5])
+
+
+def test_group_split_validation_rows_have_no_training_twin():
+    from vlasteer.improvement_head import _validation_split
+
+    _, _, ctx = _contexts(n_ctx=30, rows=3)
+    for seed in range(5):
+        val, train, split = _validation_split(ctx.size, ImprovementHeadConfig(seed=seed), ctx)
+        assert split == "group"
+        assert set(ctx[val].tolist()).isdisjoint(ctx[train].tolist())
+
+
+def test_leave_one_context_out_predicts_each_context_with_a_head_that_never_saw_it():
+    from vlasteer.improvement_head import leave_one_context_out
+
+    config = ImprovementHeadConfig(max_epochs=3)
+    x, y, ctx = _contexts(n_ctx=4, rows=3, d=4)
+    result = leave_one_context_out(x, y, ctx, config)
+    pred = np.zeros(len(y))
+    for name in np.unique(ctx):
+        held = ctx == name
+        head = MLPImprovementHead(config)
+        head.fit(x[~held], y[~held], groups=ctx[~held])
+        pred[held] = head.predict(x[held])
+    assert result.pearson == pytest.approx(pearson(pred, y), abs=1e-6)
+    assert result.mse == pytest.approx(float(np.mean((pred - y) ** 2)), rel=1e-5)
+    means = [(pred[ctx == k].mean(), y[ctx == k].mean()) for k in np.unique(ctx)]
+    assert result.context_pearson == pytest.approx(
+        pearson(*map(np.array, zip(*means, strict=True))), abs=1e-6
+    )
+    assert (result.n_rows, result.n_contexts) == (12, 4)
+
+
+@pytest.mark.slow
+def test_leave_one_context_out_exposes_what_the_row_split_hides():
+    """Δ̂ unrelated to the features: the row split's twins make the head look good, while the
+    held-out contexts show it has learned nothing that transfers; a learnable Δ̂ does transfer."""
+    from vlasteer.improvement_head import leave_one_context_out
+
+    config = ImprovementHeadConfig(lr=3e-3, max_epochs=100)
+    x, y, ctx = _contexts(n_ctx=20, rows=5, d=4, learnable=False)
+    row = MLPImprovementHead(config).fit(x, y)
+    noise = leave_one_context_out(x, y, ctx, config)
+    assert (noise.n_contexts, noise.n_rows) == (20, 100)
+    assert noise.pearson < 0.5
+    assert row.val_pearson - noise.pearson > 0.3  # what the twins inflate
+    assert noise.mse > 0.9 * float(np.var(y))  # no better than predicting the mean
+    x, y, ctx = _contexts(n_ctx=20, rows=5, d=4, learnable=True)
+    signal = leave_one_context_out(x, y, ctx, config)
+    assert signal.pearson > 0.7
+    assert signal.context_pearson > 0.7
+    with pytest.raises(VlasteerError, match="at least 2 contexts"):
+        leave_one_context_out(x, y, ["same"] * len(y), config)

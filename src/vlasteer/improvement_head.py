@@ -6,6 +6,12 @@ weight decay 1e-3), MSE, up to 200 epochs with early stopping on a 20 % validati
 are the defaults of ``ImprovementHeadConfig``. The scaler is fitted on the training split only
 (the validation split stays unseen) and is saved with the weights, so a loaded head scores raw
 features exactly as the trained one did.
+
+Rows of D_Δ come in contexts: every o_0 of one (task, context) shares that context's Δ̂ and has
+near-identical features, so a validation row whose context also sits in training is a twin, not a
+test. ``fit(..., groups=contexts)`` therefore splits whole contexts, and ``leave_one_context_out``
+scores every context with a head trained without it: the honest estimate of how well ψ ranks a
+context it has not seen. ``fit`` without ``groups`` keeps the paper's row split (the shipped head).
 """
 
 from __future__ import annotations
@@ -101,6 +107,25 @@ class HeadFitResult:
     epochs_run: int
     n_train: int
     n_val: int
+    split: str = "row"
+    """How the validation split was drawn: "row" (seeded rows, the paper's) or "group" (whole groups)."""
+
+    def to_dict(self) -> dict[str, float | int | str]:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class ContextValidation:
+    """Leave-one-context-out validation: each context predicted by a head trained without it."""
+
+    pearson: float
+    """Pearson r of held-out predictions against observed Δ̂ over all rows (NaN if either is constant)."""
+    context_pearson: float
+    """Pearson r of per-context mean prediction against per-context mean Δ̂ (one point per context)."""
+    mse: float
+    """Mean squared error of the held-out predictions over all rows."""
+    n_rows: int
+    n_contexts: int
 
     def to_dict(self) -> dict[str, float | int]:
         return asdict(self)
@@ -139,6 +164,70 @@ def _as_features(features: Any, dim: int | None = None) -> np.ndarray:
     if not np.all(np.isfinite(x)):
         raise VlasteerError("features contain NaN or inf; check the LFP feature extraction.")
     return x
+
+
+def _validation_split(n: int, c: ImprovementHeadConfig, groups: Any) -> tuple[np.ndarray, np.ndarray, str]:
+    """(val rows, train rows, "row" | "group"), seeded by ``c.seed``."""
+    rng = np.random.default_rng(c.seed)
+    names = [] if groups is None else [str(g) for g in groups]
+    if groups is not None and len(names) != n:
+        raise VlasteerError(
+            f"groups has {len(names)} entries for {n} rows; pass one group (context) per row."
+        )
+    if len(set(names)) < 2:
+        perm = rng.permutation(n)
+        n_val = min(n - 1, max(1, round(c.val_fraction * n)))
+        return perm[:n_val], perm[n_val:], "row"
+    g = np.array(names)
+    unique = sorted(set(names))
+    target = max(1, round(c.val_fraction * n))
+    val_names: list[str] = []
+    count = 0
+    for k in rng.permutation(len(unique)):
+        if count >= target or len(val_names) == len(unique) - 1:
+            break
+        val_names.append(unique[k])
+        count += int(np.sum(g == unique[k]))
+    on_val = np.isin(g, val_names)
+    return np.flatnonzero(on_val), np.flatnonzero(~on_val), "group"
+
+
+def leave_one_context_out(
+    features: np.ndarray,
+    delta_hat: np.ndarray,
+    contexts: Any,
+    config: ImprovementHeadConfig | None = None,
+) -> ContextValidation:
+    """Fit one head per context on the other contexts' rows (early stopping on whole contexts),
+    predict the held-out context's rows, and correlate all held-out predictions with Δ̂."""
+    x = _as_features(features)
+    y = np.asarray(delta_hat, dtype=np.float64).reshape(-1)
+    ctx = np.array([str(v) for v in contexts])
+    if ctx.size != x.shape[0] or y.size != x.shape[0]:
+        raise VlasteerError(
+            f"features ({x.shape[0]} rows), delta_hat ({y.size}) and contexts ({ctx.size}) must align; "
+            "pass one Δ̂ and one context per row."
+        )
+    names = sorted(set(ctx.tolist()))
+    if len(names) < 2:
+        raise VlasteerError(
+            f"leave-one-context-out needs at least 2 contexts, got {len(names)}; search more contexts."
+        )
+    pred = np.zeros(y.size)
+    for name in names:
+        test = ctx == name
+        head = MLPImprovementHead(config or ImprovementHeadConfig())
+        head.fit(x[~test], y[~test], groups=ctx[~test])
+        pred[test] = head.predict(x[test])
+    per_pred = [float(pred[ctx == k].mean()) for k in names]
+    per_true = [float(y[ctx == k].mean()) for k in names]
+    return ContextValidation(
+        pearson=pearson(pred, y),
+        context_pearson=pearson(np.array(per_pred), np.array(per_true)),
+        mse=float(np.mean((pred - y) ** 2)),
+        n_rows=int(y.size),
+        n_contexts=len(names),
+    )
 
 
 def _train(
@@ -185,8 +274,12 @@ class MLPImprovementHead:
     def dim(self) -> int | None:
         return None if self._mean is None else int(self._mean.size)
 
-    def fit(self, features: np.ndarray, delta_hat: np.ndarray) -> HeadFitResult:
-        """Train on features (N, d) and Δ̂ (N,); returns validation MSE and Pearson r."""
+    def fit(self, features: np.ndarray, delta_hat: np.ndarray, groups: Any = None) -> HeadFitResult:
+        """Train on features (N, d) and Δ̂ (N,); returns validation MSE and Pearson r.
+
+        ``groups`` (N,), e.g. each row's (task, context): validate on whole groups, so no validation
+        row has a training twin. Without it, or with a single group, the split is by row.
+        """
         c = self.config
         x = _as_features(features)
         y = np.asarray(delta_hat, dtype=np.float32).reshape(-1)
@@ -202,10 +295,8 @@ class MLPImprovementHead:
                 f"the improvement head needs at least 2 examples (one to validate on), got {n}."
             )
 
-        rng = np.random.default_rng(c.seed)
-        perm = rng.permutation(n)
-        n_val = min(n - 1, max(1, round(c.val_fraction * n)))
-        val_idx, train_idx = perm[:n_val], perm[n_val:]
+        val_idx, train_idx, split = _validation_split(n, c, groups)
+        n_val = len(val_idx)
 
         mean = x[train_idx].mean(axis=0)
         std = x[train_idx].std(axis=0)
@@ -234,6 +325,7 @@ class MLPImprovementHead:
             epochs_run=epoch,
             n_train=len(train_idx),
             n_val=n_val,
+            split=split,
         )
         return self.result
 

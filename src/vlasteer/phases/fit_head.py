@@ -6,8 +6,14 @@ D_Δ (``RUN/datasets/D_delta.json``, written by search) holds one row per o_0 of
 spec (task, condition, seed, perturbation), its context and the context's Δ̂. o_0 is rendered again from
 the spec (initial states are a function of the spec), π^RFT's ``features(o_0, instruction)`` are the
 inputs and Δ̂ the target of the paper's MLP head (d → 64 → 1, z-scored features, early stopping on a 20%
-split). Writes ``RUN/head/head.pt`` (weights and scaler) and ``RUN/head/fit.json`` (validation MSE and
-the correlation of predicted with observed Δ̂).
+split of rows). Writes ``RUN/head/head.pt`` (weights and scaler) and ``RUN/head/fit.json``.
+
+The rows of one (task, context) share its Δ̂ and have near-identical features, so the early-stopping
+split's numbers (``val_mse``, ``val_pearson``, split "row") have training twins and say little. The
+head is validated by context instead: ``leave_one_context_out`` in fit.json holds the Pearson r of
+held-out predictions, each context scored by a head trained on the other contexts only (and stopped
+early on whole contexts), over rows (``pearson``) and over per-context means (``context_pearson``).
+The shipped head itself is the paper's fit on every row, unchanged by this validation.
 
 With ``head_labels.source = rft`` the targets are π^RFT's own improvement instead: per (task, context) of
 D_Δ, ``head_labels.rollouts`` π^RFT closed-loop rollouts against as many independent base rollouts, on
@@ -22,6 +28,7 @@ import json
 import sys
 import time
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -33,6 +40,9 @@ from vlasteer.phases.rundir import header
 from vlasteer.phases.rundir import open_run
 from vlasteer.phases.rundir import require
 from vlasteer.phases.rundir import stage_config
+
+if TYPE_CHECKING:
+    from vlasteer.improvement_head import ImprovementHeadConfig
 
 
 def instruction(run: RunDir, spec: EpisodeSpec) -> str:
@@ -99,6 +109,19 @@ def rft_delta_rows(run: RunDir, rows: Sequence[dict]) -> list[dict]:
     return out
 
 
+def context_validation(
+    feats: np.ndarray, delta: np.ndarray, rows: Sequence[dict], config: ImprovementHeadConfig
+) -> dict:
+    """fit.json's ``leave_one_context_out`` entry: the held-out correlation, or why there is none."""
+    from vlasteer.improvement_head import leave_one_context_out
+
+    contexts = [f"{r['task']}|{r['context']}" for r in rows]
+    n = len(set(contexts))
+    if n < 2:
+        return {"n_contexts": n, "note": "one (task, context) only: nothing to hold out"}
+    return leave_one_context_out(feats, delta, contexts, config).to_dict()
+
+
 def run_fit_head(run: RunDir) -> dict:
     from vlasteer.improvement_head import MLPImprovementHead
 
@@ -123,6 +146,7 @@ def run_fit_head(run: RunDir) -> dict:
     model = MLPImprovementHead(run.config.head)
     result = model.fit(feats, delta)
     model.save(run.head_path)
+    loco = context_validation(feats, delta, rows, run.config.head)
     info = {
         "labels": source,
         "rows": len(rows),
@@ -131,12 +155,20 @@ def run_fit_head(run: RunDir) -> dict:
         **result.to_dict(),
         "delta_hat_mean": float(delta.mean()),
         "delta_hat_std": float(delta.std()),
+        "leave_one_context_out": loco,
     }
     write_json(run.path("head", "fit.json"), info)
     run.mark_finished("fit_head", time.perf_counter() - t0, head=str(run.head_path), val_mse=result.val_mse)
+    if "pearson" in loco:
+        held = (
+            f"leave-one-context-out Pearson r {loco['pearson']:.3f} over {loco['n_rows']} rows "
+            f"({loco['context_pearson']:.3f} over {loco['n_contexts']} context means)"
+        )
+    else:
+        held = f"no leave-one-context-out r ({loco['note']})"
     print(
-        f"fit-head: val MSE {result.val_mse:.4f}, Pearson r {result.val_pearson:.3f} on {result.n_val} rows "
-        f"-> {run.head_path}",
+        f"fit-head: {held}; early-stopping split by row (has twins): val MSE {result.val_mse:.4f}, "
+        f"r {result.val_pearson:.3f} on {result.n_val} rows -> {run.head_path}",
         file=sys.stderr,
     )
     return info
