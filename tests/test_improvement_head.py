@@ -228,3 +228,18 @@ def test_leave_one_context_out_exposes_what_the_row_split_hides():
     assert signal.context_pearson > 0.7
     with pytest.raises(VlasteerError, match="at least 2 contexts"):
         leave_one_context_out(x, y, ["same"] * len(y), config)
+
+
+def test_fit_head_reports_no_context_correlation_below_three_contexts():
+    from vlasteer.phases.fit_head import context_validation
+
+    x, y, _ = _contexts(n_ctx=2, rows=3, d=4)
+    rows = [{"task": "t", "context": f"c{i // 3}"} for i in range(6)]
+    out = context_validation(x, y, rows, ImprovementHeadConfig(max_epochs=2))
+    assert out["n_contexts"] == 2
+    assert "pearson" not in out
+    assert "at least 3" in out["note"]
+    rows = [{"task": "t", "context": f"c{i // 2}"} for i in range(6)]
+    out = context_validation(x, y, rows, ImprovementHeadConfig(max_epochs=2))
+    assert out["n_contexts"] == 3
+    assert np.isfinite(out["context_pearson"])  # three context means: a real correlation

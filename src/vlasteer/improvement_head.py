@@ -121,7 +121,8 @@ class ContextValidation:
     pearson: float
     """Pearson r of held-out predictions against observed Δ̂ over all rows (NaN if either is constant)."""
     context_pearson: float
-    """Pearson r of per-context mean prediction against per-context mean Δ̂ (one point per context)."""
+    """Pearson r of per-context mean prediction against per-context mean Δ̂ (one point per context;
+    NaN below 3 contexts, where two points give ±1 whatever the head does)."""
     mse: float
     """Mean squared error of the held-out predictions over all rows."""
     n_rows: int
@@ -223,7 +224,7 @@ def leave_one_context_out(
     per_true = [float(y[ctx == k].mean()) for k in names]
     return ContextValidation(
         pearson=pearson(pred, y),
-        context_pearson=pearson(np.array(per_pred), np.array(per_true)),
+        context_pearson=pearson(np.array(per_pred), np.array(per_true)) if len(names) >= 3 else math.nan,
         mse=float(np.mean((pred - y) ** 2)),
         n_rows=int(y.size),
         n_contexts=len(names),

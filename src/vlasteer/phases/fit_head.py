@@ -117,8 +117,10 @@ def context_validation(
 
     contexts = [f"{r['task']}|{r['context']}" for r in rows]
     n = len(set(contexts))
-    if n < 2:
-        return {"n_contexts": n, "note": "one (task, context) only: nothing to hold out"}
+    if n < 3:
+        # one context leaves nothing to hold out; with two, each fold trains on a single context (one
+        # Δ̂, nothing to rank) and the correlation is ±1 by construction
+        return {"n_contexts": n, "note": f"{n} (task, context) only: a held-out correlation needs at least 3"}
     return leave_one_context_out(feats, delta, contexts, config).to_dict()
 
 
