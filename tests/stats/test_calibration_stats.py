@@ -12,10 +12,12 @@ import pytest
 from vlasteer.calibration import CalibrationWarning
 from vlasteer.calibration import conformal_threshold
 from vlasteer.errors import VlasteerError
+from vlasteer.stats.calibration import gate_statistics
 from vlasteer.stats.calibration import group_splits
 from vlasteer.stats.calibration import grouped_alpha_sweep
 from vlasteer.stats.calibration import harmful_count
 from vlasteer.stats.calibration import leave_one_condition_out
+from vlasteer.stats.calibration import rate_interval
 
 Z95 = 1.6448536269514722  # Φ⁻¹(0.95)
 
@@ -41,8 +43,9 @@ def synthetic_run(seed: int, *, conditions=("c0", "c1", "c2", "c3"), n_pert=10, 
     return np.array(scores), np.array(deltas), np.array(groups), np.array(conds)
 
 
-def old_row_split_fpr(scores, deltas, groups, alpha, n_splits=5, seed=0):
-    """The E4 sweep before issue 15: split the rows of every combination between both sides."""
+def old_row_split_fprs(scores, deltas, groups, alpha, n_splits=5, seed=0):
+    """Test FPR per split of the E4 sweep before issue 15, which split the rows of every
+    combination between both sides."""
     rng = np.random.default_rng(seed)
     fprs = []
     for _ in range(n_splits):
@@ -56,7 +59,7 @@ def old_row_split_fpr(scores, deltas, groups, alpha, n_splits=5, seed=0):
             q = conformal_threshold(scores[cal], deltas[cal], alpha).q_hat
         harmful = deltas[test] < 0
         fprs.append(float(np.mean(scores[test][harmful] >= q)))
-    return float(np.mean(fprs))
+    return fprs
 
 
 def test_group_splits_never_put_one_combination_on_both_sides() -> None:
@@ -95,11 +98,20 @@ def test_grouped_sweep_keeps_fpr_within_a_binomial_margin_of_alpha(seed: int) ->
         assert r.never_steers == 0
 
 
+def test_row_split_sweep_understates_the_spread_that_grouped_splits_show() -> None:
+    scores, deltas, groups, _ = synthetic_run(2)
+    old = old_row_split_fprs(scores, deltas, groups, 0.1)
+    grouped = grouped_alpha_sweep(scores, deltas, groups, [0.1])[0]
+    # every harmful test row has a near-identical twin in calibration, so the old FPR sits on α
+    assert abs(np.mean(old) - 0.1) < 0.02
+    assert grouped.fpr_sd > 5 * np.std(old, ddof=1)
+
+
 def test_leave_one_condition_out_exposes_a_shift_the_row_split_sweep_hides() -> None:
     scores, deltas, groups, conds = synthetic_run(11, shift=("c3", 1.0))
     alpha = 0.1
     # The old sweep looks fine: every harmful test row has a twin on the calibration side.
-    old = old_row_split_fpr(scores, deltas, groups, alpha)
+    old = float(np.mean(old_row_split_fprs(scores, deltas, groups, alpha)))
     m_side = len(set(groups[deltas < 0].tolist())) / 2
     assert old <= alpha + Z95 * math.sqrt(alpha * (1 - alpha) * (2 / m_side))
     # Held out, condition c3's harmful combinations pass a threshold set on the other conditions.
@@ -131,6 +143,31 @@ def test_effective_m_counts_combinations_not_rows() -> None:
     deltas = np.where(np.repeat(np.arange(42) < 15, 5), -0.2, 0.0)
     h = harmful_count(deltas, groups)
     assert (h.m, h.m_eff, h.n, h.n_groups) == (75, 15, 210, 42)
+
+
+def test_wilson_interval_matches_scipy() -> None:
+    stats = pytest.importorskip("scipy.stats")
+    for k, n in [(2, 15), (0, 15), (15, 15), (30, 75)]:
+        ci = stats.binomtest(k, n).proportion_ci(confidence_level=0.95, method="wilson")
+        assert rate_interval(k, n) == pytest.approx((ci.low, ci.high), abs=1e-9)
+    assert all(math.isnan(v) for v in rate_interval(0, 0))
+
+
+def test_gate_statistics_count_combinations_for_the_intervals() -> None:
+    scores, deltas, groups, _ = synthetic_run(3)
+    q = 0.5
+    g = gate_statistics(scores, deltas, q, groups)
+    harmful = deltas < 0
+    assert g.confusion.fp == int(np.sum(harmful & (scores >= q)))
+    assert g.confusion.tn == int(np.sum(harmful & (scores < q)))
+    m_eff = len(set(groups[harmful].tolist()))
+    n_help = len(set(groups[~harmful].tolist()))
+    assert (g.harmful.m, g.harmful.m_eff, g.n_helpful_groups) == (int(harmful.sum()), m_eff, n_help)
+    assert (g.fpr_lo, g.fpr_hi) == pytest.approx(rate_interval(g.confusion.fpr * m_eff, m_eff))
+    # an interval at the row count would be √5 narrower: rows of one combination are not independent
+    rows_lo, rows_hi = rate_interval(g.confusion.fp, g.confusion.n_harmful)
+    assert g.fpr_hi - g.fpr_lo > 2 * (rows_hi - rows_lo)
+    assert g.to_dict()["m_eff"] == m_eff
 
 
 def test_bad_input_names_the_problem() -> None:

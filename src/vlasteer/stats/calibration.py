@@ -10,7 +10,9 @@ repeated, not independent ones, so every statistic here treats the combination a
   spread over splits and a binomial margin computed from the number of harmful *combinations*;
 * ``leave_one_condition_out``: calibrate on every other condition, test on the held-out one:
   transfer to a condition the calibration never saw, which is the deployment question;
-* ``harmful_count``: m (harmful rows) beside the effective m (distinct harmful combinations).
+* ``harmful_count``: m (harmful rows) beside the effective m (distinct harmful combinations);
+* ``gate_statistics``: a gate's confusion matrix on a test set, with Wilson intervals for its FPR
+  and TPR whose sample sizes are the harmful / helpful *combinations*.
 
 Labels follow ``vlasteer.calibration``: Y = 1{Δ̂ ≥ 0}, so Δ̂ = 0 counts as helpful everywhere.
 Thresholds come from ``vlasteer.calibration.conformal_threshold`` and decisions from its
@@ -35,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from vlasteer.calibration import CalibrationWarning
+from vlasteer.calibration import Confusion
 from vlasteer.calibration import conformal_threshold
 from vlasteer.calibration import confusion
 from vlasteer.errors import ConfigError
@@ -95,6 +98,81 @@ def harmful_count(delta_hat: Any, groups: Any) -> HarmfulCount:
         m_eff=len(set(g[harmful].tolist())),
         n=int(d.size),
         n_groups=len(set(g.tolist())),
+    )
+
+
+def rate_interval(k: float, n: float, level: float = 0.95) -> tuple[float, float]:
+    """Two-sided Wilson interval of a proportion k/n; (NaN, NaN) when n = 0.
+
+    ``k`` may be fractional: a rate measured on rows, times the effective n (combinations).
+    """
+    if n <= 0:
+        return math.nan, math.nan
+    z = NormalDist().inv_cdf((1 + level) / 2)
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+@dataclass(frozen=True)
+class GateStatistics:
+    """A gate's decisions on a test set, with intervals at the effective sample sizes."""
+
+    confusion: Confusion
+    """Row counts and the paper's rates (accuracy, TPR, FPR, TNR, FNR, refusal rate)."""
+    harmful: HarmfulCount
+    n_helpful_groups: int
+    """Distinct combinations with a helpful row (Δ̂ ≥ 0): the effective n behind TPR."""
+    fpr_lo: float
+    fpr_hi: float
+    tpr_lo: float
+    tpr_hi: float
+    level: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            **self.confusion.to_dict(),
+            "m": self.harmful.m,
+            "m_eff": self.harmful.m_eff,
+            "n_groups": self.harmful.n_groups,
+            "n_helpful_groups": self.n_helpful_groups,
+            "fpr_interval": [self.fpr_lo, self.fpr_hi],
+            "tpr_interval": [self.tpr_lo, self.tpr_hi],
+            "level": self.level,
+        }
+
+
+def gate_statistics(
+    scores: Any,
+    delta_hat: Any,
+    threshold: Any,
+    groups: Any,
+    *,
+    level: float = 0.95,
+    threshold_groups: Any = None,
+) -> GateStatistics:
+    """``confusion`` of ``threshold`` (a float, ``Threshold`` or ``MondrianThreshold``) on the rows,
+    with Wilson intervals for FPR over m_eff harmful and TPR over the helpful combinations.
+
+    ``groups``: each row's combination; ``threshold_groups``: the per-task groups a Mondrian
+    threshold steers by (its ``steer(scores, groups)`` argument).
+    """
+    s, d, g = _arrays(scores, delta_hat, groups)
+    c = confusion(s, d, threshold, threshold_groups)
+    h = harmful_count(d, g)
+    n_help = len(set(g[d >= 0].tolist()))
+    fpr = rate_interval(c.fpr * h.m_eff, h.m_eff, level) if c.n_harmful else (math.nan, math.nan)
+    tpr = rate_interval(c.tpr * n_help, n_help, level) if c.n_helpful else (math.nan, math.nan)
+    return GateStatistics(
+        confusion=c,
+        harmful=h,
+        n_helpful_groups=n_help,
+        fpr_lo=fpr[0],
+        fpr_hi=fpr[1],
+        tpr_lo=tpr[0],
+        tpr_hi=tpr[1],
+        level=float(level),
     )
 
 
