@@ -12,6 +12,9 @@ The interval of the mean difference (``paired_difference``):
 * ``method="bootstrap"``: the percentile bootstrap over seeds (resample the n pairs with
   replacement, ``N_BOOT`` times, seeded), used for n < ``SMALL_N`` under ``"auto"``, where the
   normal quantile is not yet trustworthy for bounded, skewed outcomes such as success rates.
+  With very few pairs the percentile bootstrap runs narrow (n identical differences give a
+  zero-width interval, whatever the truth), so below about 10 pairs no verdict says much; pool
+  cells (``pooled_difference``) or run more seeds.
 
 ``sided`` reads ``level`` two ways. ``"two"``: [lo, hi] is the two-sided interval at ``level``,
 so each end is a one-sided bound at (1 + level)/2. ``"lower"`` / ``"upper"``: lo and hi are each a
