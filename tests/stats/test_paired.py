@@ -12,6 +12,7 @@ from vlasteer.errors import UnknownNameError
 from vlasteer.errors import VlasteerError
 from vlasteer.stats.paired import SMALL_N
 from vlasteer.stats.paired import PairedDiff
+from vlasteer.stats.paired import align_seeds
 from vlasteer.stats.paired import paired_difference
 from vlasteer.stats.paired import pooled_difference
 from vlasteer.stats.paired import verdict
@@ -191,3 +192,13 @@ def test_text_shows_the_interval() -> None:
     assert d.text() == "+0.120 [+0.050, +0.190] (95% two-sided, paired normal, n=60)"
     one = PairedDiff(mean=0.12, lo=0.05, hi=0.19, n=12, level=0.95, method="bootstrap", sided="lower")
     assert one.text(2) == "+0.12 ≥ +0.05 (95% one-sided, paired bootstrap, n=12)"
+
+
+def test_align_seeds_keeps_only_shared_seeds_in_order() -> None:
+    a = {12: 1.0, 10: 0.0, 11: 1.0}
+    b = {11: 0.0, 12: 1.0, 13: 1.0}  # seed 10 failed to run under B, 13 under A
+    x, y = align_seeds(a, b)
+    assert x.tolist() == [1.0, 1.0]  # seeds 11, 12
+    assert y.tolist() == [0.0, 1.0]
+    with pytest.raises(VlasteerError, match="share no seed"):
+        align_seeds({1: 1.0}, {2: 0.0})

@@ -164,6 +164,19 @@ def _interval(d: np.ndarray, *, level: float, sided: str, seed: int, method: str
     return PairedDiff(mean=mean, lo=float(lo), hi=float(hi), n=n, level=level, method=method, sided=sided)
 
 
+def align_seeds(a: Mapping[Any, float], b: Mapping[Any, float]) -> tuple[np.ndarray, np.ndarray]:
+    """(a, b) outcomes on the seeds both methods ran, in sorted seed order; a, b: seed → outcome.
+
+    A seed one method lacks (its episode failed to run) drops out of both, so the pairs stay pairs.
+    """
+    shared = sorted(set(a) & set(b))
+    if not shared:
+        raise VlasteerError(
+            f"the two methods share no seed ({len(a)} and {len(b)} seeds); run both on the same seed block."
+        )
+    return np.array([float(a[k]) for k in shared]), np.array([float(b[k]) for k in shared])
+
+
 def paired_difference(
     a: Any,
     b: Any,
