@@ -28,9 +28,9 @@ import numpy as np
 from vlasteer.config import write_json
 from vlasteer.environment import EpisodeSpec
 from vlasteer.phases.evaluate import source_factory
-from vlasteer.phases.presets import load_snapshot
 from vlasteer.phases.rundir import RunDir
 from vlasteer.phases.rundir import stage_seed
+from vlasteer.phases.snapshot import load_snapshot
 from vlasteer.rollouts.executor import Job
 from vlasteer.rollouts.rollout import RolloutConfig
 

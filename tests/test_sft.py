@@ -6,14 +6,14 @@ import json
 
 import numpy as np
 import pytest
+from vlasteer.sft import TRAIN_STATE
+from vlasteer.sft import train_lfp
 
 from vlasteer import cli
 from vlasteer.language_policy import LanguageDataset
 from vlasteer.language_policy import TrainConfig
 from vlasteer.language_policy import load
 from vlasteer.lfps.builtin import BuiltinLFP
-from vlasteer.sft import TRAIN_STATE
-from vlasteer.sft import train_lfp
 
 
 @pytest.fixture

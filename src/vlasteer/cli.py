@@ -26,7 +26,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "vlasteer.vlas.builtin.probe",
         "measure the built-in VLA per task under prompts and scenes",
     ),
-    "sft": ("vlasteer.sft", "narrated fine-tuning: train the language feedback policy on D_nar"),
+    "sft": (
+        "vlasteer.phases.sft",
+        "narrated fine-tuning of the LFP on D_nar, then on-policy narration rounds",
+    ),
     "proxy": (
         "vlasteer.deploy.proxy",
         "steering proxy between an openpi robot client and an openpi policy server",

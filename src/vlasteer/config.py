@@ -2,7 +2,8 @@
 
 Every stage defines a dataclass whose fields carry a default and a one-line docstring, and a dict
 of named presets. ``parse`` reads ``--preset NAME`` first (with a "did you mean" for typos), then
-lets tyro override any field from the command line.
+lets tyro override any field from the command line. ``--config NAME`` is an alias of ``--preset NAME``
+in every command (docs/libero.md uses it).
 """
 
 from __future__ import annotations
@@ -27,6 +28,36 @@ def get_preset(presets: Mapping[str, T], name: str, kind: str = "preset") -> T:
     return presets[check_name(kind, name, presets)]
 
 
+PRESET_FLAGS = ("--preset", "--config")
+"""The flag that names a preset, and its alias."""
+
+
+def names_a_preset(argv: Sequence[str]) -> bool:
+    """Whether ``argv`` names a preset (``--preset NAME``, ``--preset=NAME`` or the ``--config`` alias)."""
+    return any(a in PRESET_FLAGS or a.startswith(tuple(f + "=" for f in PRESET_FLAGS)) for a in argv)
+
+
+def _take_preset(argv: list[str]) -> str | None:
+    """Remove the last preset flag (and its value) from ``argv``; return the name it gave."""
+    name = None
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        arg = argv[i]
+        if arg in PRESET_FLAGS and i + 1 < len(argv):
+            name = argv[i + 1]
+            i += 2
+            continue
+        flag, eq, value = arg.partition("=")
+        if eq and flag in PRESET_FLAGS:
+            name = value
+        else:
+            out.append(arg)
+        i += 1
+    argv[:] = out
+    return name
+
+
 def parse(
     config_type: type[T],
     argv: Sequence[str] | None,
@@ -42,17 +73,7 @@ def parse(
     argv = list(argv or [])
     default: T | None = None
     if presets:
-        name = default_preset or next(iter(presets))
-        for flag in ("--preset", "--preset="):
-            for i, arg in enumerate(argv):
-                if flag == "--preset" and arg == flag and i + 1 < len(argv):
-                    name = argv[i + 1]
-                    del argv[i : i + 2]
-                    break
-                if flag == "--preset=" and arg.startswith(flag):
-                    name = arg[len(flag) :]
-                    del argv[i]
-                    break
+        name = _take_preset(argv) or default_preset or next(iter(presets))
         default = get_preset(presets, name)
         description += f"\n\nPresets (--preset NAME, now {name!r}): {', '.join(presets)}."
     return tyro.cli(config_type, args=argv, prog=prog, description=description, default=default)

@@ -21,9 +21,9 @@ from vlasteer.environment import EpisodeSpec
 from vlasteer.errors import ConfigError
 from vlasteer.phases import ablation
 from vlasteer.phases.presets import PRESETS
-from vlasteer.phases.presets import EvaluateConfig
 from vlasteer.phases.rundir import RunDir
 from vlasteer.phases.rundir import lfp_digest
+from vlasteer.phases.schema import AblationConfig
 from vlasteer.results import Cell
 from vlasteer.results import Experiment
 from vlasteer.results import Table
@@ -33,7 +33,7 @@ CONTEXT = "nominal/nominal"
 
 
 def _run(tmp_path: Path) -> RunDir:
-    from vlasteer.sft import new_policy
+    from vlasteer.lfps import new_policy
 
     q = PRESETS["quick"]
     cfg = dataclasses.replace(
@@ -52,7 +52,10 @@ def _run(tmp_path: Path) -> RunDir:
         head=dataclasses.replace(q.head, max_epochs=5),
         calibrate=dataclasses.replace(q.calibrate, perturbations=("sood1",), rollouts=2),
         evaluate=dataclasses.replace(
-            q.evaluate, conditions=("nominal",), perturbations=("nominal",), ablation_rollouts=2
+            q.evaluate,
+            conditions=("nominal",),
+            perturbations=("nominal",),
+            ablation=dataclasses.replace(q.evaluate.ablation, rollouts=2),
         ),
     )
     run = RunDir(cfg)
@@ -209,9 +212,9 @@ def test_held_lfp_speaks_once_per_episode_and_holds_it() -> None:
 
 
 def test_distilled_needs_the_ablation_searches() -> None:
-    assert PRESETS["paper"].evaluate.ablation_distilled
-    with pytest.raises(ConfigError, match=r"--evaluate\.ablation too"):
-        EvaluateConfig(ablation=False, ablation_distilled=True)
+    assert PRESETS["paper"].evaluate.ablation.distilled
+    with pytest.raises(ConfigError, match=r"--evaluate\.ablation\.enabled too"):
+        AblationConfig(enabled=False, distilled=True)
 
 
 def _e5(distilled: bool) -> Experiment:

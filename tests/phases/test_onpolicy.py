@@ -13,7 +13,7 @@ from vlasteer.envs.tabletop import get_task
 from vlasteer.errors import ConfigError
 from vlasteer.language_policy import LanguageDataset
 from vlasteer.phases.presets import PRESETS
-from vlasteer.phases.presets import SFTStageConfig
+from vlasteer.phases.schema import SFTConfig
 
 
 def _tiny(run: Path, rounds: int):
@@ -103,6 +103,6 @@ def test_zero_rounds_is_the_papers_single_pass(tmp_path: Path) -> None:
 
 def test_a_negative_round_count_is_refused() -> None:
     with pytest.raises(ConfigError, match="onpolicy_rounds"):
-        SFTStageConfig(onpolicy_rounds=-1)
+        SFTConfig(onpolicy_rounds=-1)
     with pytest.raises(ConfigError, match="onpolicy_rollouts"):
-        SFTStageConfig(onpolicy_rollouts=0)
+        SFTConfig(onpolicy_rollouts=0)

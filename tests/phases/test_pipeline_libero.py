@@ -42,10 +42,10 @@ from vlasteer.improvement_head import ImprovementHeadConfig  # noqa: E402
 from vlasteer.language_policy import train_preset  # noqa: E402
 from vlasteer.phases.best_arm import BestArmConfig  # noqa: E402
 from vlasteer.phases.presets import PRESETS  # noqa: E402
-from vlasteer.phases.presets import CalibrateConfig  # noqa: E402
-from vlasteer.phases.presets import ExpConfig  # noqa: E402
-from vlasteer.phases.presets import PipelineConfig  # noqa: E402
-from vlasteer.phases.presets import RFTStageConfig  # noqa: E402
+from vlasteer.phases.schema import CalibrateConfig  # noqa: E402
+from vlasteer.phases.schema import ExpConfig  # noqa: E402
+from vlasteer.phases.schema import PipelineConfig  # noqa: E402
+from vlasteer.phases.schema import RFTConfig  # noqa: E402
 from vlasteer.testing.openai_server import FakeChatServer  # noqa: E402
 from vlasteer.vla import VLAMetadata  # noqa: E402
 
@@ -170,7 +170,7 @@ def tiny_libero_config(
             seed_rollouts=1,
             arm=BestArmConfig(initial_rollouts=1, keep_top=1, extra_rollouts=1, base_rollouts=2),
         ),
-        rft=RFTStageConfig(
+        rft=RFTConfig(
             rollouts=1, round_size=2, max_rounds=1, train=replace(train_preset("qwen3vl", "rft"), max_steps=2)
         ),
         head=ImprovementHeadConfig(max_epochs=5),

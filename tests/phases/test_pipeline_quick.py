@@ -25,7 +25,7 @@ def quick_run(tmp_path_factory: pytest.TempPathFactory) -> dict:
     torch.set_num_threads(1)
     run = tmp_path_factory.mktemp("quick") / "run"
     # E5 distilled is on in the paper preset only; here it runs on quick sizes, stopped and resumed too
-    args = ["--preset", "quick", "--run", str(run), "--no-progress", "--evaluate.ablation-distilled"]
+    args = ["--preset", "quick", "--run", str(run), "--no-progress", "--evaluate.ablation.distilled"]
     assert pipeline_main([*args, "--stop-after", "sft"]) == 0
     first = json.loads((run / "stages.json").read_text())
     keys_after_sft = _store_keys(run)

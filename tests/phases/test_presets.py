@@ -15,18 +15,18 @@ from vlasteer.envs.tabletop.tasks import get_task
 from vlasteer.errors import ConfigError
 from vlasteer.errors import UnknownNameError
 from vlasteer.phases.presets import PRESETS
-from vlasteer.phases.presets import CalibrateConfig
-from vlasteer.phases.presets import ExpConfig
-from vlasteer.phases.presets import HeadLabelConfig
-from vlasteer.phases.presets import NarrateConfig
-from vlasteer.phases.presets import PipelineConfig
-from vlasteer.phases.presets import from_dict
-from vlasteer.phases.presets import load_snapshot
-from vlasteer.phases.presets import parse_context
 from vlasteer.phases.rundir import RunDir
 from vlasteer.phases.rundir import open_run
 from vlasteer.phases.rundir import stage_config
 from vlasteer.phases.rundir import stage_seed
+from vlasteer.phases.schema import CalibrateConfig
+from vlasteer.phases.schema import ExpConfig
+from vlasteer.phases.schema import HeadLabelConfig
+from vlasteer.phases.schema import NarrateConfig
+from vlasteer.phases.schema import PipelineConfig
+from vlasteer.phases.schema import parse_context
+from vlasteer.phases.snapshot import from_dict
+from vlasteer.phases.snapshot import load_snapshot
 
 
 @pytest.mark.parametrize("name", sorted(PRESETS))
@@ -186,7 +186,7 @@ def test_a_libero_snapshot_round_trips_without_importing_the_simulator(tmp_path:
     write_json(tmp_path / "config.json", cfg)
     assert load_snapshot(tmp_path / "config.json") == cfg
     code = (
-        "import sys; from vlasteer.phases.presets import load_snapshot; from vlasteer.phases.rundir import RunDir; "
+        "import sys; from vlasteer.phases.snapshot import load_snapshot; from vlasteer.phases.rundir import RunDir; "
         f"r = RunDir(load_snapshot({str(tmp_path / 'config.json')!r})); r.env_factory(); r.vla_factory(); "
         "r.instruction('task0', 'sood1'); "
         "print(sorted(m for m in ('mujoco', 'robosuite', 'libero') if m in sys.modules))"
@@ -209,3 +209,66 @@ def _plain(cfg: PipelineConfig) -> dict:
     from vlasteer.config import to_jsonable
 
     return to_jsonable(cfg)
+
+
+def test_an_unknown_or_misspelt_snapshot_key_is_an_error_that_names_it(tmp_path: Path) -> None:
+    data = _plain(PRESETS["quick"])
+    data["calibrate"]["alhpa"] = 0.3  # a hand-edit typo must not silently fall back to the default α
+    (tmp_path / "config.json").write_text(json.dumps(data))
+    with pytest.raises(UnknownNameError, match=r"calibrate\.alhpa.*Did you mean 'alpha'") as info:
+        load_snapshot(tmp_path / "config.json")
+    assert str(tmp_path / "config.json") in str(info.value)
+    data = _plain(PRESETS["quick"])
+    data["no_such_field"] = 1
+    with pytest.raises(UnknownNameError, match="no_such_field"):
+        from_dict(PipelineConfig, data)
+
+
+def test_a_snapshot_with_the_flat_evaluate_layout_loads_into_the_groups(tmp_path: Path) -> None:
+    """Runs started before E3/E5/E6's options were grouped wrote them flat; they load unchanged."""
+    data = _plain(PRESETS["demo"])
+    e = data["evaluate"]
+    a, s, lat = e.pop("ablation"), e.pop("scaling"), e.pop("latency")
+    e.update(ablation=a["enabled"], ablation_rollouts=a["rollouts"], ablation_tasks=a["tasks"])
+    e.update(ablation_distilled=a["distilled"], scaling_sizes=s["sizes"], scaling_visual=s["visual"])
+    e.update(scaling_semantic=s["semantic"], scaling_rollouts=s["rollouts"], latency=lat["enabled"])
+    e.update(latency_episodes=lat["episodes"], latency_perturbation=lat["perturbation"])
+    e.update(latency_regimes=lat["regimes"], latency_max_steps=lat["max_steps"])
+    for key in ("per_task", "fallback"):  # added with --calibrate.per-task
+        del data["calibrate"][key]
+    (tmp_path / "config.json").write_text(json.dumps(data))
+    assert load_snapshot(tmp_path / "config.json") == PRESETS["demo"]
+
+
+def test_empty_name_tuples_are_the_benchmarks_own() -> None:
+    from vlasteer.envs.registry import get_benchmark
+
+    for env, cfg in (("tabletop", PipelineConfig()), ("libero", PRESETS["libero-ood"])):
+        bench = get_benchmark(env)
+        assert cfg.exp.tasks == bench.train_tasks
+        assert cfg.evaluate.perturbations == bench.perturbations
+        assert cfg.evaluate.compose_tasks == bench.compose_tasks
+    assert PipelineConfig().evaluate.conditions == get_benchmark("tabletop").conditions
+    assert ExpConfig().tasks == ()  # the schema itself names no benchmark's tasks
+
+
+def test_the_schema_imports_no_benchmark() -> None:
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; import vlasteer.phases.schema; "
+        "print(sorted(m for m in sys.modules if m.startswith('vlasteer.envs.') and m != 'vlasteer.envs.registry'))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
+
+
+def test_every_command_takes_the_same_preset_names_and_the_config_alias(tmp_path: Path) -> None:
+    from vlasteer.config import names_a_preset
+
+    for argv in (["--preset", "quick"], ["--preset=quick"], ["--config", "quick"], ["--config=quick"]):
+        assert names_a_preset(argv)
+        cfg = stage_config(["--run", str(tmp_path / "r"), *argv], "vlasteer sft", "x")
+        assert cfg.exp == PRESETS["quick"].exp
+    assert not names_a_preset(["--run", "r", "--sft.train.max-steps", "2"])

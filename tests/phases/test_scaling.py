@@ -16,8 +16,9 @@ from vlasteer.errors import ConfigError
 from vlasteer.language_policy import LanguageDataset
 from vlasteer.phases import scaling
 from vlasteer.phases.presets import PRESETS
-from vlasteer.phases.presets import EvaluateConfig
 from vlasteer.phases.rundir import RunDir
+from vlasteer.phases.schema import EvaluateConfig
+from vlasteer.phases.schema import ScalingConfig
 
 # two (task, context) pairs; pair 0 has 3 successful episodes of 4 replan steps, pair 1 only 2 of 3 steps
 EPISODES = {(0, 0): 4, (0, 1): 4, (0, 2): 4, (1, 0): 3, (1, 1): 3}
@@ -29,7 +30,9 @@ def _run(tmp_path: Path, sizes: tuple[int, ...] = (1, 3), k: int = 3) -> RunDir:
         base,
         run=tmp_path / "run",
         rft=dataclasses.replace(base.rft, rollouts=k),
-        evaluate=dataclasses.replace(base.evaluate, scaling_sizes=sizes),
+        evaluate=dataclasses.replace(
+            base.evaluate, scaling=dataclasses.replace(base.evaluate.scaling, sizes=sizes)
+        ),
     )
     run = RunDir(cfg)
     img = np.zeros((8, 8, 3), np.uint8)
@@ -97,15 +100,18 @@ def test_a_setting_outside_the_benchmark_is_named(tmp_path: Path) -> None:
     with pytest.raises(UnknownNameError, match="viewpoint_distractors"):  # the did-you-mean
         dataclasses.replace(
             run.config,
-            evaluate=dataclasses.replace(run.config.evaluate, scaling_visual="viewpoint_distractor"),
+            evaluate=dataclasses.replace(
+                run.config.evaluate,
+                scaling=dataclasses.replace(run.config.evaluate.scaling, visual="viewpoint_distractor"),
+            ),
         )
 
 
 def test_sizes_must_be_increasing_and_positive() -> None:
     for bad in ((3, 1), (0, 2), (2, 2)):
-        with pytest.raises(ConfigError, match="scaling_sizes"):
-            EvaluateConfig(scaling_sizes=bad)
-    assert EvaluateConfig().scaling_sizes == (10, 30, 50)  # the paper's sizes
+        with pytest.raises(ConfigError, match=r"scaling\.sizes"):
+            ScalingConfig(sizes=bad)
+    assert EvaluateConfig().scaling.sizes == (10, 30, 50)  # the paper's sizes
 
 
 def test_settings_are_nominal_visual_semantic(tmp_path: Path) -> None:
@@ -114,6 +120,6 @@ def test_settings_are_nominal_visual_semantic(tmp_path: Path) -> None:
     e = run.config.evaluate
     assert scaling.settings(run) == {
         "nominal": (scene, "nominal"),
-        "visual": (e.scaling_visual, "nominal"),
-        "semantic": (scene, e.scaling_semantic),
+        "visual": (e.scaling.visual, "nominal"),
+        "semantic": (scene, e.scaling.semantic),
     }

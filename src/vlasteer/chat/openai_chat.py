@@ -132,6 +132,24 @@ class ChatConfig:
         return self.api_key or os.environ.get(self.api_key_env, "")
 
 
+@dataclass(frozen=True)
+class ChatEndpointConfig:
+    """The endpoint fields the VLM narrator and the LLM perturber share (``narrate.*``, ``search.*``).
+
+    Stage configs inherit these two fields rather than nest them, so their flags stay
+    ``--narrate.endpoint`` / ``--search.model`` and the run snapshot keeps its flat keys.
+    """
+
+    endpoint: str = ""
+    """The OpenAI-compatible endpoint root, e.g. http://127.0.0.1:8000/v1 (vlm narrator / llm perturber only)."""
+    model: str = "default"
+    """The model name the server expects (vlm narrator / llm perturber only)."""
+
+    def chat_config(self) -> ChatConfig:
+        """The ``ChatConfig`` of this endpoint, with the client's default timeouts and retries."""
+        return ChatConfig(base_url=self.endpoint, model=self.model)
+
+
 # ----------------------------------------------------------------------------------------------
 # Messages
 

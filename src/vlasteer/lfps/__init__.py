@@ -1,5 +1,91 @@
-"""Backends of the language feedback policy seam (``vlasteer.language_policy``).
+"""Backends of the language feedback policy seam (``vlasteer.language_policy``), and training one into a directory.
 
 - ``builtin``: a small VLM trained from scratch on CPU, the embedded default;
 - ``qwen3vl``: Qwen3-VL with LoRA through transformers and peft, the paper's LFP.
+
+``new_policy(backend)`` builds a fresh one; ``train_lfp`` trains one into an output directory, resumably.
+SFT (``phases/sft.py``), its on-policy rounds, RFT and E3's π^RFT_s all train through ``train_lfp``.
 """
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+from pathlib import Path
+
+from vlasteer.config import write_json
+from vlasteer.errors import ConfigError
+from vlasteer.language_policy import MANIFEST
+from vlasteer.language_policy import LanguageDataset
+from vlasteer.language_policy import LanguagePolicy
+from vlasteer.language_policy import TrainConfig
+from vlasteer.language_policy import TrainSummary
+from vlasteer.language_policy import load
+
+TRAIN_STATE = "train_state"
+"""``OUT/train_state``: the step checkpoints a cut-short training resumes from."""
+SUMMARY = "train_summary.json"
+"""``OUT/train_summary.json``: written last, so its presence means the training finished."""
+
+
+def new_policy(
+    backend: str, *, model: str = "Qwen/Qwen3-VL-4B-Instruct", device: str = "auto", seed: int = 0
+) -> LanguagePolicy:
+    """A freshly initialised LFP of ``backend``."""
+    if backend == "builtin":
+        from vlasteer.lfps.builtin import BuiltinLFP
+        from vlasteer.lfps.builtin import BuiltinLFPConfig
+
+        return BuiltinLFP(BuiltinLFPConfig(device=device, seed=seed))
+    if backend == "qwen3vl":
+        from vlasteer.lfps.qwen3vl import Qwen3VLLFP
+        from vlasteer.lfps.qwen3vl import Qwen3VLLFPConfig
+
+        return Qwen3VLLFP(Qwen3VLLFPConfig(model=model, device=device, seed=seed))
+    raise ConfigError(f"unknown LFP backend {backend!r}; use 'builtin' or 'qwen3vl'")
+
+
+def is_complete(out: Path) -> bool:
+    """A training output is complete when the policy and its summary are both written."""
+    return (out / MANIFEST).is_file() and (out / SUMMARY).is_file()
+
+
+def train_lfp(
+    dataset: LanguageDataset,
+    out: str | Path,
+    train: TrainConfig,
+    *,
+    backend: str = "builtin",
+    model: str = "Qwen/Qwen3-VL-4B-Instruct",
+    init: str | Path | None = None,
+    device: str = "auto",
+    restart: bool = False,
+    progress: bool = True,
+) -> TrainSummary:
+    """Train an LFP on ``dataset`` into ``out``, resuming from ``out/train_state`` when a run was cut short.
+
+    ``init`` loads a saved LFP to start from (RFT from the SFT checkpoint); otherwise a fresh
+    ``backend`` policy is built. A complete ``out`` is returned as is unless ``restart``.
+    """
+    out = Path(out)
+    if restart and out.exists():
+        shutil.rmtree(out)
+    if is_complete(out):
+        data = json.loads((out / SUMMARY).read_text())
+        fields = {f.name for f in dataclasses.fields(TrainSummary)}
+        data = {k: v for k, v in data.items() if k in fields}
+        data["losses"] = tuple(data.get("losses", ()))
+        return TrainSummary(**data)
+    if (out / MANIFEST).is_file():
+        # a policy without a summary: the final save was cut; redo it from the last step checkpoint
+        (out / MANIFEST).unlink()
+    policy = (
+        load(init, device=device)
+        if init is not None
+        else new_policy(backend, model=model, device=device, seed=train.seed)
+    )
+    summary = policy.train(dataset, train, checkpoint_dir=out / TRAIN_STATE, progress=progress)
+    policy.save(out)
+    write_json(out / SUMMARY, summary)
+    return summary

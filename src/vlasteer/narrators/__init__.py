@@ -1,12 +1,12 @@
 """Narrator backends: ``oracle`` (simulator ground truth) and ``vlm`` (a VLM over an OpenAI-compatible endpoint).
 
-``make_narrator(NarratorConfig(kind=...))`` builds one from configuration.
+``make_narrator(config)`` builds the one a run's ``narrate`` config names (``phases.schema.NarrateConfig``);
+stage 2 (``phases/narrate.py``) and the on-policy rounds narrate through it.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from dataclasses import field
+from typing import TYPE_CHECKING
 
 from vlasteer.errors import check_name
 from vlasteer.narrator import Narrator
@@ -14,26 +14,17 @@ from vlasteer.narrators.oracle import OracleNarrator
 from vlasteer.narrators.vlm import VLMNarrator
 from vlasteer.narrators.vlm import VLMNarratorConfig
 
+if TYPE_CHECKING:
+    from vlasteer.phases.schema import NarrateConfig
+
 KINDS = ("oracle", "vlm")
 
 
-@dataclass(frozen=True)
-class NarratorConfig:
-    """Which narrator narrates D_exp into D_nar."""
-
-    kind: str = "oracle"
-    """"oracle" (simulator ground truth, built-in tabletop) or "vlm" (a VLM behind an OpenAI-compatible endpoint)."""
-    vlm: VLMNarratorConfig = field(default_factory=VLMNarratorConfig)
-    """Settings of the VLM narrator (used when kind is "vlm")."""
-
-    def __post_init__(self) -> None:
-        check_name("narrator kind", self.kind, KINDS)
-
-
-def make_narrator(config: NarratorConfig) -> Narrator:
-    if config.kind == "vlm":
-        return VLMNarrator(config.vlm)
+def make_narrator(config: NarrateConfig) -> Narrator:
+    """The narrator ``config.narrator`` names; the VLM one talks to ``config.endpoint`` / ``config.model``."""
+    if check_name("narrator", config.narrator, KINDS) == "vlm":
+        return VLMNarrator(VLMNarratorConfig(chat=config.chat_config()))
     return OracleNarrator()
 
 
-__all__ = ["KINDS", "NarratorConfig", "OracleNarrator", "VLMNarrator", "VLMNarratorConfig", "make_narrator"]
+__all__ = ["KINDS", "OracleNarrator", "VLMNarrator", "VLMNarratorConfig", "make_narrator"]

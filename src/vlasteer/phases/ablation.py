@@ -1,7 +1,7 @@
 """E5 distilled: each search variant's ℓ* distilled into its own LFP, head and threshold, run closed loop.
 
 ``experiment_e5`` (``phases/evaluate.py``) searches in every mode and replays each ℓ* open-loop; with
-``evaluate.ablation_distilled`` it also runs the paper's version of the ablation, built here:
+``evaluate.ablation.distilled`` it also runs the paper's version of the ablation, built here:
 
 - trajectory (the method): the run's own π^RFT, improvement head and calibrated q̂, nothing retrained;
 - phrase, open_loop (static rewrite): the stages of the main run on a ``VariantRun`` whose outputs live in
@@ -12,7 +12,7 @@
   π^RFT's own improvement with ``head_labels.source = rft``; features from its π^RFT) and
   ``calibrate.run_calibrate`` (the run's α and calibration grid on E5's tasks);
 - every variant's calibrated policy (steer when ψ ≥ q̂, else the task instruction) and the VLA run on the
-  same seeds: E5's tasks × ``evaluate.conditions`` × ``evaluate.perturbations``, ``ablation_rollouts``
+  same seeds: E5's tasks × ``evaluate.conditions`` × ``evaluate.perturbations``, ``ablation.rollouts``
   each. Phrase and trajectory steer closed loop; the static variant's LFP speaks once, at o_0, and its
   utterance is held for the episode (``HeldLFP``), as a static rewrite is.
 
@@ -133,7 +133,7 @@ def delta_rows(run: RunDir, searches: Sequence[dict]) -> list[dict]:
     Rollouts that failed to run (infrastructure errors, skipped by the search) are not in the results
     summary, so unlike the main search's D_Δ they give no row here.
     """
-    from vlasteer.phases.presets import parse_context
+    from vlasteer.phases.schema import parse_context
 
     base_seed = stage_seed("search", run.config.seed)
     out = []
@@ -262,7 +262,7 @@ def evaluate_distilled(
                                 source=source,
                                 specs=tuple(
                                     EpisodeSpec(task, cond, first + i, pert)
-                                    for i in range(e.ablation_rollouts)
+                                    for i in range(e.ablation.rollouts)
                                 ),
                                 rollout=rollout,
                                 meta={"stage": "evaluate", "method": "cp" if prefix == "eval/cp" else name},
@@ -350,7 +350,7 @@ def run_distilled(
         ],
         "training": training,
         "seconds": seconds,
-        "rollouts": run.config.evaluate.ablation_rollouts,
+        "rollouts": run.config.evaluate.ablation.rollouts,
         "conditions": list(run.config.evaluate.conditions),
         "perturbations": list(run.config.evaluate.perturbations),
         "tasks": list(tasks),

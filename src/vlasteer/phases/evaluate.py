@@ -13,12 +13,12 @@ ID and OOD are relative to the LFP's training scene (``exp.condition``), as in t
 
 Written to ``RUN/metrics/`` (``vlasteer.results.Experiment``; the series keys are in docs/pipeline.md):
 E1 success by condition, perturbation and task; E2 Compose; E3 data scaling (``phases/scaling.py``, when
-``evaluate.scaling_sizes`` is set); E4 refusal (NR/RFT/CP success, confusion matrices, the α sweep over
-random calibration/test splits, success against FPR); E5 the search ablation (``evaluate.ablation``;
-each variant distilled into its own calibrated policy with ``evaluate.ablation_distilled``,
+``evaluate.scaling.sizes`` is set); E4 refusal (NR/RFT/CP success, confusion matrices, the α sweep over
+random calibration/test splits, success against FPR); E5 the search ablation (``evaluate.ablation.enabled``;
+each variant distilled into its own calibrated policy with ``evaluate.ablation.distilled``,
 ``phases/ablation.py``); E6
 latency of the VLA alone and steered by the run's π^RFT, sync and async (``vlasteer.deploy.latency``,
-``evaluate.latency``); E7 mean length of successful episodes; E8 search efficiency (this run's search plus
+``evaluate.latency.enabled``); E7 mean length of successful episodes; E8 search efficiency (this run's search plus
 the synthetic benchmark if present). E1, E2, E4 and E7 are written first, so a later failure keeps them.
 """
 
@@ -88,7 +88,7 @@ def source_factory(run: RunDir, method: str):
     if method in ("vla", "vla_sft"):
         return TaskInstruction
     if method == "base":
-        from vlasteer.phases.pipeline import ensure_base
+        from vlasteer.phases.sft import ensure_base
 
         return partial(closed_loop, str(ensure_base(run)), d)
     if method == "sft":
@@ -487,12 +487,12 @@ VARIANTS = {"open_loop": "static", "phrase": "phrase", "trajectory": "trajectory
 
 
 def ablation_tasks(run: RunDir) -> list[str]:
-    """E5's tasks: ``evaluate.ablation_tasks``, or every training task when it is empty."""
-    chosen = run.config.evaluate.ablation_tasks or run.config.exp.tasks
+    """E5's tasks: ``evaluate.ablation.tasks``, or every training task when it is empty."""
+    chosen = run.config.evaluate.ablation.tasks or run.config.exp.tasks
     extra = [t for t in chosen if t not in run.config.exp.tasks]
     if extra:
         raise ConfigError(
-            f"evaluate.ablation_tasks names {extra}, which are not training tasks (exp.tasks = "
+            f"evaluate.ablation.tasks names {extra}, which are not training tasks (exp.tasks = "
             f"{list(run.config.exp.tasks)}); E5 searches only training tasks"
         )
     return list(chosen)
@@ -500,8 +500,8 @@ def ablation_tasks(run: RunDir) -> list[str]:
 
 def experiment_e5(run: RunDir) -> Experiment:
     """The search ablation: search in each mode, replay each mode's ℓ* on fresh seeds against the VLA, and
-    (``evaluate.ablation_distilled``) distil each mode into its own calibrated policy, run closed loop."""
-    from vlasteer.phases.presets import parse_context
+    (``evaluate.ablation.distilled``) distil each mode into its own calibrated policy, run closed loop."""
+    from vlasteer.phases.schema import parse_context
     from vlasteer.phases.search import context_id
     from vlasteer.phases.search import results_path
     from vlasteer.phases.search import run_search
@@ -536,7 +536,7 @@ def experiment_e5(run: RunDir) -> Experiment:
     for task in tasks:
         for context in c.search.contexts:
             cond, pert = parse_context(context)
-            specs = tuple(EpisodeSpec(task, cond, first + i, pert) for i in range(e.ablation_rollouts))
+            specs = tuple(EpisodeSpec(task, cond, first + i, pert) for i in range(e.ablation.rollouts))
             sources = {"vla": TaskInstruction}
             sources.update({n: partial(OpenLoopSequence, tuple(best[n][(task, context)])) for n in VARIANTS})
             for name, source in sources.items():
@@ -573,12 +573,12 @@ def experiment_e5(run: RunDir) -> Experiment:
     notes = [
         f"Replay: each variant is searched with the same allocation ({c.search.arm.method}) over "
         f"{c.search.candidates} rewrites; its ℓ* is then replayed open-loop by replan step on "
-        f"{e.ablation_rollouts} fresh seeds per (task, context), the same seeds for every variant; tasks: "
+        f"{e.ablation.rollouts} fresh seeds per (task, context), the same seeds for every variant; tasks: "
         f"{', '.join(tasks)}"
-        + ("" if tuple(tasks) == tuple(c.exp.tasks) else " (evaluate.ablation_tasks)")
+        + ("" if tuple(tasks) == tuple(c.exp.tasks) else " (evaluate.ablation.tasks)")
         + ".",
     ]
-    if e.ablation_distilled:
+    if e.ablation.distilled:
         from vlasteer.phases.ablation import run_distilled
 
         d = run_distilled(run, summaries, VARIANTS, tasks)
@@ -594,7 +594,7 @@ def experiment_e5(run: RunDir) -> Experiment:
         ]
     else:
         notes.append(
-            "Only the replay was run (evaluate.ablation_distilled is off): the selected sequences are compared "
+            "Only the replay was run (evaluate.ablation.distilled is off): the selected sequences are compared "
             "directly, which isolates the search space but not the distillation the paper's table includes."
         )
     seconds["total"] = round(time.perf_counter() - t0, 1)
@@ -674,12 +674,12 @@ def experiment_e6(run: RunDir) -> Experiment:
     def specs_for(rep: int) -> list[EpisodeSpec]:
         return [
             EpisodeSpec(
-                tasks[i % len(tasks)], c.exp.condition, first + 1000 * rep + i, e.latency_perturbation
+                tasks[i % len(tasks)], c.exp.condition, first + 1000 * rep + i, e.latency.perturbation
             )
-            for i in range(e.latency_episodes)
+            for i in range(e.latency.episodes)
         ]
 
-    env = run.env_factory(min(c.batch_size, e.latency_episodes))()
+    env = run.env_factory(min(c.batch_size, e.latency.episodes))()
     vla = run.vla_factory()()
     policy = factories.lfp(str(require(run.checkpoint("rft"), "rft")), c.device)
     # NR with the run's head: ψ is computed at o_0 (its cost is in the first step) and every episode steers
@@ -697,13 +697,13 @@ def experiment_e6(run: RunDir) -> Experiment:
         vla,
         [("vla_only", None), ("sync", "rft"), ("async", "rft")],
         specs_for,
-        regimes=e.latency_regimes,
+        regimes=e.latency.regimes,
         repeats=1,
         period_s=period,
         seed=c.seed,
         lfp={"rft": policy},
         gate=gate,
-        max_steps=e.latency_max_steps,
+        max_steps=e.latency.max_steps,
         progress=c.progress,
     )
     seconds = time.perf_counter() - t0
@@ -739,7 +739,7 @@ def experiment_e6(run: RunDir) -> Experiment:
         return "—" if value is None else Cell(value, se, 0)
 
     tables = []
-    for regime in e.latency_regimes:
+    for regime in e.latency.regimes:
         tables.append(
             Table(
                 f"Per replan step, {regime} regime"
@@ -780,10 +780,10 @@ def experiment_e6(run: RunDir) -> Experiment:
                 ),
             )
         )
-    capped = f", each capped at {e.latency_max_steps} control steps" if e.latency_max_steps else ""
+    capped = f", each capped at {e.latency.max_steps} control steps" if e.latency.max_steps else ""
     notes = [
-        f"{e.latency_episodes} episodes per (config, regime){capped}, training tasks in turn, scene "
-        f"{c.exp.condition!r} (the LFP's training scene), instruction {e.latency_perturbation!r}; one batch of "
+        f"{e.latency.episodes} episodes per (config, regime){capped}, training tasks in turn, scene "
+        f"{c.exp.condition!r} (the LFP's training scene), instruction {e.latency.perturbation!r}; one batch of "
         f"{env.num_envs} environments, so one replan round is one batched VLA (and LFP) call.",
         "Steered configs run the run's π^RFT with its improvement head as an NR gate (ψ computed at o_0, every "
         "episode steers), so the LFP is on every replan step: sync waits for ℓ_t, async (vlasteer.deploy.steer.AsyncLFP) "
@@ -910,12 +910,12 @@ def run_evaluate(run: RunDir) -> dict[str, str]:
     from vlasteer.phases.scaling import experiment_e3
 
     check_sizes(run)  # before any rollout: a size D_RFT cannot supply is a config error
-    if e.ablation:
+    if e.ablation.enabled:
         ablation_tasks(run)
-    if e.latency:
+    if e.latency.enabled:
         from vlasteer.errors import check_name
 
-        check_name("evaluate.latency_perturbation", e.latency_perturbation, run.benchmark.perturbations)
+        check_name("evaluate.latency.perturbation", e.latency.perturbation, run.benchmark.perturbations)
     res = rollouts(run)
     written = {}
     train = {k: v for k, v in res.items() if k[3] in run.config.exp.tasks and k[1:] in set(main)}
@@ -926,11 +926,11 @@ def run_evaluate(run: RunDir) -> dict[str, str]:
     for x in exps:  # written as they finish, so a later experiment's failure keeps these
         written[x.id] = str(x.save(run.root))
     later = []
-    if e.scaling_sizes:
+    if e.scaling.sizes:
         later.append(experiment_e3)
-    if e.ablation:
+    if e.ablation.enabled:
         later.append(experiment_e5)
-    if e.latency:
+    if e.latency.enabled:
         later.append(experiment_e6)
     later.append(experiment_e8)
     seconds = {"E1,E2,E4,E7": round(time.perf_counter() - t0, 1)}
@@ -950,7 +950,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     cfg = stage_config(
         argv,
         "vlasteer evaluate",
-        "Evaluate every method on identical seeds; write E1-E4, E6-E8 (and E5 with --evaluate.ablation).",
+        "Evaluate every method on identical seeds; write E1-E4, E6-E8 (and E5 with --evaluate.ablation.enabled).",
     )
     run_evaluate(open_run(cfg))
     return 0

@@ -81,19 +81,6 @@ def collect_exp(run: RunDir) -> dict:
     return summary
 
 
-def make_narrator(run: RunDir):
-    c = run.config.narrate
-    if c.narrator == "oracle":
-        from vlasteer.narrators.oracle import OracleNarrator
-
-        return OracleNarrator()
-    from vlasteer.chat.openai_chat import ChatConfig
-    from vlasteer.narrators.vlm import VLMNarrator
-    from vlasteer.narrators.vlm import VLMNarratorConfig
-
-    return VLMNarrator(VLMNarratorConfig(chat=ChatConfig(base_url=c.endpoint, model=c.model)))
-
-
 def narrate(run: RunDir) -> dict:
     """D_exp episodes → ``NarratorEpisode``s (one frame per replan step) → narrator → ``D_nar.npz``."""
     from vlasteer.language_policy import LanguageDataset
@@ -122,6 +109,7 @@ def narrate_jobs(
     ``what`` names the videos in errors; rows' ``episode`` ids start at ``first_episode``.
     """
     from vlasteer.narrator import NarratorEpisode
+    from vlasteer.narrators import make_narrator
 
     store = run.store
     episodes, images = [], {}
@@ -151,7 +139,7 @@ def narrate_jobs(
         raise VlasteerError(
             f"{what} has no recorded episodes to narrate; run `vlasteer narrate` after {what} rollouts"
         )
-    result = make_narrator(run).narrate(episodes, progress=run.config.progress)
+    result = make_narrator(run.config.narrate).narrate(episodes, progress=run.config.progress)
     ids = {e.episode_id: first_episode + i for i, e in enumerate(episodes)}
     rows = []
     cap = run.config.narrate.max_segment_frames

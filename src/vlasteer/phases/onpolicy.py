@@ -111,7 +111,7 @@ def label_accuracy(results) -> dict[str, float]:
 
 def run_rounds(run: RunDir, dataset, *, train_round0) -> list[dict]:
     """Round 0 (``train_round0(dataset, out)``), then every on-policy round; returns one summary per round."""
-    from vlasteer.sft import train_lfp
+    from vlasteer.lfps import train_lfp
 
     c = run.config
     out = round_checkpoint(run, 0)

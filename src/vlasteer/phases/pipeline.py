@@ -4,7 +4,7 @@
     vlasteer pipeline --run runs/demo --preset demo       # what `vlasteer demo` runs
     vlasteer pipeline --run runs/paper --preset paper --executor ray
     vlasteer pipeline --run runs/quick --stop-after sft   # stop there; rerun without it to go on
-    vlasteer pipeline --run runs/libero --config libero-ood --vla-url ws://gpu:8000 --sft.model /ckpt/qwen3-vl \
+    vlasteer pipeline --run runs/libero --preset libero-ood --vla-url ws://gpu:8000 --sft.model /ckpt/qwen3-vl \
         --narrate.endpoint http://gpu:8001/v1 --search.endpoint http://gpu:8002/v1 --executor ray
 
 Stages: D_exp rollouts → narrate → sft → search → rft → fit-head → calibrate → evaluate → report.
@@ -24,67 +24,11 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from vlasteer.phases.presets import STAGES
 from vlasteer.phases.rundir import RunDir
 from vlasteer.phases.rundir import header
 from vlasteer.phases.rundir import open_run
-from vlasteer.phases.rundir import require
 from vlasteer.phases.rundir import stage_config
-
-
-def ensure_base(run: RunDir):
-    """π^Base, the LFP backend before any fine-tuning (the paper's zero-shot baseline), saved once."""
-    from vlasteer.sft import new_policy
-
-    c = run.config
-    base = run.checkpoint("base")
-    if not (base / "lfp.json").is_file():
-        new_policy(c.sft.backend, model=c.sft.model, device=c.device, seed=c.sft.train.seed).save(base)
-    return base
-
-
-def run_sft(run: RunDir) -> dict:
-    """π^SFT on D_nar (G's ``train_lfp``), then ``sft.onpolicy_rounds`` rounds of on-policy narration
-    (``phases/onpolicy.py``); the untuned LFP is saved as π^Base."""
-    from vlasteer.language_policy import load_run_dataset
-    from vlasteer.phases.onpolicy import run_rounds
-    from vlasteer.sft import train_lfp
-
-    t0 = time.perf_counter()
-    c = run.config
-    rounds = c.sft.onpolicy_rounds
-    header(
-        3,
-        "sft",
-        f"narrated fine-tuning of the {c.sft.backend} LFP"
-        + (
-            f", then {rounds} on-policy narration round(s) of {c.sft.onpolicy_rollouts} rollouts/task"
-            if rounds
-            else ""
-        ),
-        train_steps=(c.sft.train.max_steps or 0) + rounds * (c.sft.onpolicy_train.max_steps or 0),
-        rollouts=rounds * c.sft.onpolicy_rollouts * len(c.exp.tasks),
-    )
-    require(run.dataset("nar"), "narrate")
-    ensure_base(run)
-
-    def train_round0(dataset, out):
-        return train_lfp(
-            dataset,
-            out,
-            c.sft.train,
-            backend=c.sft.backend,
-            model=c.sft.model,
-            device=c.device,
-            progress=c.progress,
-        )
-
-    history = run_rounds(run, load_run_dataset(run.root, "nar"), train_round0=train_round0)
-    last = history[-1]
-    run.mark_finished(
-        "sft", time.perf_counter() - t0, steps=last["steps"], final_loss=last["final_loss"], rounds=history
-    )
-    return {"steps": last["steps"], "final_loss": last["final_loss"], "rounds": history}
+from vlasteer.phases.schema import STAGES
 
 
 def run_report(run: RunDir) -> str:
@@ -178,6 +122,7 @@ def _stage_functions():
     from vlasteer.phases.narrate import narrate
     from vlasteer.phases.rft import run_rft
     from vlasteer.phases.search import run_search
+    from vlasteer.phases.sft import run_sft
 
     return {
         "exp": collect_exp,

@@ -25,13 +25,13 @@ import numpy as np
 from vlasteer.config import write_json
 from vlasteer.environment import EpisodeSpec
 from vlasteer.errors import VlasteerError
-from vlasteer.phases.presets import parse_context
 from vlasteer.phases.rundir import RunDir
 from vlasteer.phases.rundir import header
 from vlasteer.phases.rundir import open_run
 from vlasteer.phases.rundir import require
 from vlasteer.phases.rundir import stage_config
 from vlasteer.phases.rundir import stage_seed
+from vlasteer.phases.schema import parse_context
 from vlasteer.phases.search import context_id
 
 
@@ -133,7 +133,7 @@ def collect(run: RunDir, prefix: str = "rft") -> dict:
 def run_rft(run: RunDir, prefix: str = "rft") -> dict:
     """Collect D_RFT (store jobs named ``prefix/...``) and fine-tune π^RFT from the run's π^SFT."""
     from vlasteer.language_policy import load_run_dataset
-    from vlasteer.sft import train_lfp
+    from vlasteer.lfps import train_lfp
 
     t0 = time.perf_counter()
     c = run.config

@@ -32,13 +32,14 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
+from vlasteer.config import names_a_preset
 from vlasteer.config import parse
 from vlasteer.config import to_jsonable
 from vlasteer.config import write_json
 from vlasteer.errors import ConfigError
 from vlasteer.phases.presets import PRESETS
-from vlasteer.phases.presets import PipelineConfig
-from vlasteer.phases.presets import load_snapshot
+from vlasteer.phases.schema import PipelineConfig
+from vlasteer.phases.snapshot import load_snapshot
 
 CONFIG = "config.json"
 STAGES_FILE = "stages.json"
@@ -83,12 +84,8 @@ class RunDir:
         return dataset_path(self.root, name)
 
     def checkpoint(self, name: str) -> Path:
-        """``checkpoints/<name>``; for ``sft``, also where ``vlasteer sft --run DIR`` writes (``lfp_sft``)."""
-        path = self.path("checkpoints", name)
-        legacy = self.path("checkpoints", "lfp_sft")
-        if name == "sft" and not path.exists() and (legacy / "lfp.json").is_file():
-            return legacy
-        return path
+        """``checkpoints/<name>``: ``base``, ``sft`` (and ``sft_round{r}``), ``rft``."""
+        return self.path("checkpoints", name)
 
     @property
     def head_path(self) -> Path:
@@ -219,28 +216,19 @@ def _run_from_argv(argv: Sequence[str]) -> Path | None:
     return None
 
 
-def _config_alias(argv: list[str]) -> list[str]:
-    """``--config NAME`` (the name issue #9 and docs/libero.md use) is ``--preset NAME``."""
-    out = []
-    for arg in argv:
-        if arg == "--config":
-            out.append("--preset")
-        elif arg.startswith("--config="):
-            out.append("--preset=" + arg.split("=", 1)[1])
-        else:
-            out.append(arg)
-    return out
-
-
 def stage_config(
     argv: Sequence[str] | None, prog: str, description: str, *, require_run: bool = True
 ) -> PipelineConfig:
-    """Parse a stage command's flags, starting from RUN/config.json when the run has one, else a preset."""
-    argv = _config_alias(list(argv or []))
+    """Parse a stage command's flags, starting from RUN/config.json when the run has one, else a preset.
+
+    ``--preset NAME`` (or its alias ``--config NAME``) picks a preset of ``phases/presets.py`` even when the
+    run has a snapshot; without either, a run with a snapshot starts from it and a new run from ``demo``.
+    """
+    argv = list(argv or [])
     run = _run_from_argv(argv)
     presets: dict[str, PipelineConfig] = dict(PRESETS)
     default = "demo"
-    if run is not None and (run / CONFIG).is_file() and not any(a.startswith("--preset") for a in argv):
+    if run is not None and (run / CONFIG).is_file() and not names_a_preset(argv):
         presets = {"snapshot": load_snapshot(run / CONFIG), **presets}
         default = "snapshot"
     if require_run and run is None and not any(a in ("-h", "--help") for a in argv):

@@ -1,4 +1,4 @@
-"""E3, data scaling: π^RFT against π^VLA-SFT fine-tuned on s successful ℓ* rollouts, s in ``evaluate.scaling_sizes``.
+"""E3, data scaling: π^RFT against π^VLA-SFT fine-tuned on s successful ℓ* rollouts, s in ``evaluate.scaling.sizes``.
 
 For each size s both methods learn from the same episodes: the first s successful rollouts of each
 (task, context) in D_RFT (``vlasteer rft`` keeps them in collection order, so the sets are nested):
@@ -16,8 +16,8 @@ overfitted more than a large one. (The full-data models' own steps come from ``r
 
 Evaluation is closed-loop, on identical episode seeds for every method and size, in three settings:
 ``nominal`` (the LFP's training scene ``exp.condition``, nominal instruction), ``visual`` (the held-out
-condition ``evaluate.scaling_visual``, nominal instruction) and ``semantic`` (the training scene with
-the paraphrase ``evaluate.scaling_semantic``), on every training task. π^RFT_s runs ungated (it always
+condition ``evaluate.scaling.visual``, nominal instruction) and ``semantic`` (the training scene with
+the paraphrase ``evaluate.scaling.semantic``), on every training task. π^RFT_s runs ungated (it always
 steers): the improvement head was fitted to the run's π^RFT features, not to π^RFT_s's, and E3 measures
 what the data buys, not the gate. Checkpoints go to ``RUN/checkpoints/scaling/``; a rerun reuses them
 and the stored episodes.
@@ -59,8 +59,8 @@ def settings(run: RunDir) -> dict[str, tuple[str, str]]:
     e, scene = run.config.evaluate, run.config.exp.condition
     return {
         "nominal": (scene, "nominal"),
-        "visual": (e.scaling_visual, "nominal"),
-        "semantic": (scene, e.scaling_semantic),
+        "visual": (e.scaling.visual, "nominal"),
+        "semantic": (scene, e.scaling.semantic),
     }
 
 
@@ -70,16 +70,16 @@ def check_sizes(run: RunDir) -> None:
     from vlasteer.errors import check_name
 
     e = run.config.evaluate
-    if e.scaling_sizes:
+    if e.scaling.sizes:
         bench = run.benchmark
-        check_name("evaluate.scaling_visual condition", e.scaling_visual, bench.conditions)
-        check_name("evaluate.scaling_semantic perturbation", e.scaling_semantic, bench.perturbations)
-    sizes, k = e.scaling_sizes, run.config.rft.rollouts
+        check_name("evaluate.scaling.visual condition", e.scaling.visual, bench.conditions)
+        check_name("evaluate.scaling.semantic perturbation", e.scaling.semantic, bench.perturbations)
+    sizes, k = e.scaling.sizes, run.config.rft.rollouts
     if sizes and max(sizes) > k:
         raise ConfigError(
-            f"evaluate.scaling_sizes {sizes} asks for {max(sizes)} successful rollouts per (task, context), "
+            f"evaluate.scaling.sizes {sizes} asks for {max(sizes)} successful rollouts per (task, context), "
             f"but D_RFT keeps at most rft.rollouts = {k}; raise --rft.rollouts to {max(sizes)} (before "
-            "`vlasteer rft`) or lower --evaluate.scaling-sizes"
+            "`vlasteer rft`) or lower --evaluate.scaling.sizes"
         )
 
 
@@ -122,7 +122,7 @@ def rft_steps(run: RunDir, size: int) -> tuple[int, int]:
 def train_rft(run: RunDir, size: int) -> Path:
     """π^RFT_s (the run's π^RFT when s = K'), trained for ``rft_steps``."""
     from vlasteer.language_policy import load_run_dataset
-    from vlasteer.sft import train_lfp
+    from vlasteer.lfps import train_lfp
 
     c = run.config
     if size == c.rft.rollouts:
@@ -193,7 +193,7 @@ def rollouts(run: RunDir) -> dict[tuple[str, int, str, str], list[Any]]:
     first = stage_seed("evaluate", c.seed) + SEED_OFFSET
     rollout = RolloutConfig(progress=False, rng_seed=c.seed)
     models = {}
-    for s in e.scaling_sizes:
+    for s in e.scaling.sizes:
         models[("rft", s)] = (run.vla_factory(), partial(closed_loop, str(train_rft(run, s)), c.device))
         if "vla_sft" in methods(run):
             models[("vla_sft", s)] = (partial(builtin_vla, str(train_vla_sft(run, s))), TaskInstruction)
@@ -209,7 +209,7 @@ def rollouts(run: RunDir) -> dict[tuple[str, int, str, str], list[Any]]:
                         vla=vla,
                         source=source,
                         specs=tuple(
-                            EpisodeSpec(task, cond, first + i, pert) for i in range(e.scaling_rollouts)
+                            EpisodeSpec(task, cond, first + i, pert) for i in range(e.scaling.rollouts)
                         ),
                         rollout=rollout,
                         meta={"stage": "evaluate", "method": method, "scaling": s},
@@ -230,7 +230,7 @@ def _cell(results) -> Cell:
 def experiment_e3(run: RunDir) -> Experiment:
     c, e = run.config, run.config.evaluate
     res = rollouts(run)
-    sizes, names, ms = e.scaling_sizes, list(settings(run)), methods(run)
+    sizes, names, ms = e.scaling.sizes, list(settings(run)), methods(run)
 
     def pooled(method: str, s: int, setting: str | None) -> Cell:
         return _cell(
@@ -270,7 +270,7 @@ def experiment_e3(run: RunDir) -> Experiment:
     short = [s for s in sizes if got[s] < s * pairs]
     where = ", ".join(f"{n} = {cond}/{pert}" for n, (cond, pert) in settings(run).items())
     notes = [
-        f"{e.scaling_rollouts} closed-loop rollouts per (method, size, setting, task) on identical seeds; "
+        f"{e.scaling.rollouts} closed-loop rollouts per (method, size, setting, task) on identical seeds; "
         f"settings: {where}; success ± binomial s.e.",
         "Both methods learn from the same episodes: the first s successful ℓ* rollouts of each (task, context) "
         "in D_RFT. RFT: the LFP fine-tuned from π^SFT on their D_RFT rows, run ungated (always steers; the "

@@ -38,7 +38,6 @@ from vlasteer.errors import VlasteerError
 from vlasteer.phases.best_arm import BASE
 from vlasteer.phases.best_arm import load_search
 from vlasteer.phases.best_arm import make_search
-from vlasteer.phases.presets import parse_context
 from vlasteer.phases.rundir import BASE_OFFSET
 from vlasteer.phases.rundir import RunDir
 from vlasteer.phases.rundir import header
@@ -46,6 +45,7 @@ from vlasteer.phases.rundir import open_run
 from vlasteer.phases.rundir import require
 from vlasteer.phases.rundir import stage_config
 from vlasteer.phases.rundir import stage_seed
+from vlasteer.phases.schema import parse_context
 
 SEED_ROLLOUT_OFFSET = 90_000
 
@@ -53,19 +53,6 @@ SEED_ROLLOUT_OFFSET = 90_000
 def context_id(context: str) -> str:
     condition, perturbation = parse_context(context)
     return f"{condition}-{perturbation}"
-
-
-def make_perturber(run: RunDir):
-    c = run.config.search
-    if c.perturber == "grammar":
-        from vlasteer.perturbers.grammar import GrammarPerturber
-
-        return GrammarPerturber()
-    from vlasteer.chat.openai_chat import ChatConfig
-    from vlasteer.perturbers.llm import LLMPerturber
-    from vlasteer.perturbers.llm import LLMPerturberConfig
-
-    return LLMPerturber(LLMPerturberConfig(chat=ChatConfig(base_url=c.endpoint, model=c.model)))
 
 
 def _job_prefix(run: RunDir, task: str, context: str) -> str:
@@ -138,17 +125,19 @@ def _candidates(
     path = run.path("search", f"{task}__{context_id(context)}__{run.config.search.mode}_candidates.json")
     if path.is_file():
         return json.loads(path.read_text())
+    from vlasteer.perturbers import make_perturber
+
     c = run.config.search
     if c.mode == "static":
         # the open-loop baseline: one rewrite of the instruction, held (OpenLoopSequence holds its last element)
-        rewrites = make_perturber(run).perturb([instruction], instruction, c.candidates, seed=run.config.seed)
+        rewrites = make_perturber(c).perturb([instruction], instruction, c.candidates, seed=run.config.seed)
         cands = {"seed": [instruction], **{f"cand{i:02d}": list(r) for i, r in enumerate(rewrites)}}
         write_json(path, cands)
         return cands
     from vlasteer.perturber import PerturberError
 
     try:
-        rewrites = make_perturber(run).perturb(
+        rewrites = make_perturber(c).perturb(
             seed_seq, instruction, c.candidates, mode=c.mode, seed=run.config.seed
         )
     except PerturberError as err:

@@ -60,9 +60,9 @@ EXPERIMENTS: dict[str, tuple[str, str, str]] = {
     "E3": (
         "Data scaling",
         "Figure “ftdata”",
-        "`vlasteer evaluate --run DIR` with `--evaluate.scaling-sizes 10 30 50` (each at most `--rft.rollouts`): "
+        "`vlasteer evaluate --run DIR` with `--evaluate.scaling.sizes 10 30 50` (each at most `--rft.rollouts`): "
         "π^RFT and π^VLA-SFT fine-tuned on the first s successful ℓ* rollouts of D_RFT, closed loop in the "
-        "nominal, visual and semantic settings; `--evaluate.scaling-sizes` empty turns it off.",
+        "nominal, visual and semantic settings; `--evaluate.scaling.sizes` empty turns it off.",
     ),
     "E4": (
         "Refusal and conformal calibration",
@@ -73,15 +73,15 @@ EXPERIMENTS: dict[str, tuple[str, str, str]] = {
     "E5": (
         "Search ablations",
         "Table “search ablations”",
-        "`vlasteer evaluate --run DIR --evaluate.ablation` (on in every preset): static-rewrite and "
+        "`vlasteer evaluate --run DIR --evaluate.ablation.enabled` (on in every preset): static-rewrite and "
         "phrase-level searches beside the trajectory-level one, each ℓ* replayed on fresh seeds; with "
-        "`--evaluate.ablation-distilled` each variant is also distilled into its own π^RFT, head and q̂ "
+        "`--evaluate.ablation.distilled` each variant is also distilled into its own π^RFT, head and q̂ "
         "and its calibrated policy run closed loop (success and refusal %, the paper's table).",
     ),
     "E6": (
         "Inference latency",
         "Table “inference time”",
-        "`vlasteer evaluate --run DIR` (`--evaluate.latency`, on by default): the VLA alone and steered by the "
+        "`vlasteer evaluate --run DIR` (`--evaluate.latency.enabled`, on by default): the VLA alone and steered by the "
         "run's π^RFT, synchronous and asynchronous, free-running and paced; also `bench/steering_latency.py`.",
     ),
     "E7": (

@@ -289,7 +289,7 @@ def q3_ablation(exps: Mapping[str, Experiment], rival: str, statement: str, cid:
             evidence += f"; refusal {pct(refused['trajectory'].mean)} vs {pct(refused[rival].mean)}"
     else:
         evidence += (
-            "; each variant's ℓ* replayed open-loop (not distilled: run with --evaluate.ablation-distilled "
+            "; each variant's ℓ* replayed open-loop (not distilled: run with --evaluate.ablation.distilled "
             "for the paper's calibrated closed-loop comparison)"
         )
     return Claim(cid, "Q3", statement, HELD if cmp.beats() else NOT_HELD, evidence, BEATS_RULE, ("E5",))
