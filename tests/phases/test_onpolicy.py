@@ -1,4 +1,4 @@
-"""On-policy narration rounds in stage 3: π^SFT's own rollouts are narrated and learnt, resumably."""
+"""On-policy narration rounds in stage 3 (``vlasteer sft``): π^SFT's own rollouts are narrated and learnt, resumably."""
 
 from __future__ import annotations
 
@@ -38,14 +38,18 @@ def _tiny(run: Path, rounds: int):
 def test_rounds_narrate_the_lfps_own_rollouts_and_a_rerun_redoes_nothing(tmp_path: Path) -> None:
     from vlasteer.phases.narrate import collect_exp
     from vlasteer.phases.narrate import narrate
-    from vlasteer.phases.pipeline import run_sft
+    from vlasteer.phases.sft import run_sft
     from vlasteer.phases.rundir import lfp_digest
     from vlasteer.phases.rundir import open_run
+
+    from vlasteer import cli
 
     run = open_run(_tiny(tmp_path / "run", rounds=2))
     collect_exp(run)
     narrate(run)
-    first = run_sft(run)
+    # `vlasteer sft --run DIR` is the stage itself: the snapshot's rounds run, and stages.json records them
+    assert cli.main(["sft", "--run", str(run.root)]) == 0
+    first = run.stages()["sft"]
 
     assert [r["round"] for r in first["rounds"]] == [0, 1, 2]
     for name in ("sft_round0", "sft_round1", "sft"):
@@ -88,7 +92,7 @@ def test_rounds_narrate_the_lfps_own_rollouts_and_a_rerun_redoes_nothing(tmp_pat
 def test_zero_rounds_is_the_papers_single_pass(tmp_path: Path) -> None:
     from vlasteer.phases.narrate import collect_exp
     from vlasteer.phases.narrate import narrate
-    from vlasteer.phases.pipeline import run_sft
+    from vlasteer.phases.sft import run_sft
     from vlasteer.phases.rundir import open_run
 
     run = open_run(_tiny(tmp_path / "run", rounds=0))

@@ -1,4 +1,8 @@
-"""``vlasteer sft``: the debug preset trains two steps, survives a kill, resumes, and leaves finished work alone."""
+"""``vlasteer sft --run DIR``: the SFT stage from the run's config, recorded in stages.json, resumable.
+
+A debug-sized run (two steps, a checkpoint after each) trains, a rerun trains nothing, a killed training
+continues from its last step checkpoint, and RFT's training starts from the SFT checkpoint.
+"""
 
 from __future__ import annotations
 
@@ -6,14 +10,17 @@ import json
 
 import numpy as np
 import pytest
-from vlasteer.sft import TRAIN_STATE
-from vlasteer.sft import train_lfp
 
 from vlasteer import cli
 from vlasteer.language_policy import LanguageDataset
 from vlasteer.language_policy import TrainConfig
 from vlasteer.language_policy import load
+from vlasteer.lfps import TRAIN_STATE
+from vlasteer.lfps import train_lfp
 from vlasteer.lfps.builtin import BuiltinLFP
+
+DEBUG = ["--sft.train.max-steps", "2", "--sft.train.checkpoint-every", "1", "--sft.onpolicy-rounds", "0"]
+"""Two optimiser steps with a checkpoint after each, no on-policy rounds: the train-and-resume smoke size."""
 
 
 @pytest.fixture
@@ -29,34 +36,33 @@ def data_file(tmp_path):
     return ds.save(tmp_path / "run" / "datasets" / "D_nar.npz")
 
 
-def test_debug_preset_trains_two_steps_and_a_rerun_resumes_not_retrains(tmp_path, data_file, capsys):
+def test_the_stage_trains_from_the_runs_config_records_itself_and_a_rerun_trains_nothing(
+    tmp_path, data_file, capsys
+):
     run = tmp_path / "run"
-    args = [
-        "sft",
-        "--preset",
-        "debug",
-        "--run",
-        str(run),
-        "--device",
-        "cpu",
-        "--no-progress",
-        "--json",
-        str(tmp_path / "s.json"),
-    ]
+    args = ["sft", "--preset", "quick", "--run", str(run), "--no-progress", *DEBUG]
     assert cli.main(args) == 0
-    out = run / "checkpoints" / "lfp_sft"
-    summary = json.loads((tmp_path / "s.json").read_text())
+    out = run / "checkpoints" / "sft"
+    summary = json.loads((out / "train_summary.json").read_text())
     assert summary["steps"] == 2
     assert len(summary["losses"]) == 2
     assert summary["resumed_from"] == 0
     assert sorted(p.name for p in (out / TRAIN_STATE).glob("step_*")) == ["step_0000001", "step_0000002"]
-    lfp = load(out)
-    assert isinstance(lfp, BuiltinLFP)
+    assert isinstance(load(out), BuiltinLFP)
+    assert (run / "checkpoints" / "base" / "lfp.json").is_file()  # π^Base, saved by the stage
+    stage = json.loads((run / "stages.json").read_text())["sft"]
+    assert stage["steps"] == 2
+    assert [r["round"] for r in stage["rounds"]] == [0]
+    snapshot = json.loads((run / "config.json").read_text())
+    assert snapshot["sft"]["train"]["max_steps"] == 2  # the run's config now says how π^SFT was trained
 
+    # the bare command reads the snapshot: same sizes, nothing retrained
+    stamp = (out / "model.pt").stat().st_mtime_ns
     capsys.readouterr()
-    assert cli.main(args) == 0
-    assert "already trained" in capsys.readouterr().out
-    assert json.loads((tmp_path / "s.json").read_text())["losses"] == summary["losses"]
+    assert cli.main(["sft", "--run", str(run), "--no-progress"]) == 0
+    assert "2 steps" in capsys.readouterr().out
+    assert (out / "model.pt").stat().st_mtime_ns == stamp
+    assert json.loads((out / "train_summary.json").read_text())["losses"] == summary["losses"]
 
 
 @pytest.mark.slow
@@ -119,30 +125,17 @@ def test_rft_path_starts_from_the_sft_checkpoint(tmp_path, data_file):
     assert not np.allclose(fresh.features(obs, tasks), load(tmp_path / "sft").features(obs, tasks), atol=1e-3)
 
 
-def test_debug_preset_with_the_qwen_backend(tmp_path, data_file):
+def test_the_qwen_backend_trains_through_the_same_stage(tmp_path, data_file):
     pytest.importorskip("peft")
     from vlasteer.testing.tiny_qwen import make_tiny_qwen3vl
 
     base = make_tiny_qwen3vl(tmp_path / "tiny-qwen3vl")
-    out = tmp_path / "qwen_sft"
-    args = [
-        "sft",
-        "--preset",
-        "debug",
-        "--backend",
-        "qwen3vl",
-        "--model",
-        str(base),
-        "--data",
-        str(data_file),
-        "--out",
-        str(out),
-        "--device",
-        "cpu",
-        "--no-progress",
-    ]
+    run = tmp_path / "run"
+    args = ["sft", "--preset", "quick", "--run", str(run), "--device", "cpu", "--no-progress", *DEBUG]
+    args += ["--sft.backend", "qwen3vl", "--sft.model", str(base), "--sft.train.batch-size", "1"]
     assert cli.main(args) == 0
-    lfp = load(out)
-    assert type(lfp).__name__ == "Qwen3VLLFP"
+    out = run / "checkpoints" / "sft"
+    assert type(load(out)).__name__ == "Qwen3VLLFP"
     assert (out / "adapter" / "adapter_model.safetensors").is_file()
     assert json.loads((out / "train_summary.json").read_text())["steps"] == 2
+    assert json.loads((run / "stages.json").read_text())["sft"]["steps"] == 2
