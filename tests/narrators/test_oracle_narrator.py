@@ -6,21 +6,23 @@ import numpy as np
 import pytest
 
 from vlasteer.environment import EpisodeSpec
+from vlasteer.errors import UnknownNameError
 from vlasteer.narrator import NarrationError
 from vlasteer.narrator import Narrator
 from vlasteer.narrator import NarratorEpisode
 from vlasteer.narrator import episode_from_rollout
 from vlasteer.narrator import most_frequent
-from vlasteer.narrators import NarratorConfig
 from vlasteer.narrators import make_narrator
 from vlasteer.narrators.oracle import OracleNarrator
+from vlasteer.phases.schema import NarrateConfig
 
 REPLAN = 5
 
 
 def expert_episodes(task: str, seeds: list[int]) -> list[NarratorEpisode]:
     """Roll the scripted expert out, recording the frame and env.current_subtask() every replan step."""
-    tabletop = pytest.importorskip("vlasteer.envs.tabletop")
+    from vlasteer.envs import tabletop
+
     env = tabletop.TabletopEnv(num_envs=len(seeds), config=tabletop.TabletopConfig(image_size=32))
     env.reset([EpisodeSpec(task=task, seed=s) for s in seeds])
     expert = tabletop.ScriptedExpert(noise=0.1, seed=0)
@@ -44,7 +46,8 @@ def expert_episodes(task: str, seeds: list[int]) -> list[NarratorEpisode]:
 
 
 def test_oracle_labels_every_frame_with_the_tasks_decomposition():
-    tabletop = pytest.importorskip("vlasteer.envs.tabletop")
+    from vlasteer.envs import tabletop
+
     episodes = expert_episodes("cube_sort", [0, 1]) + expert_episodes("bowl_drawer", [2])
     result = OracleNarrator().narrate(episodes)
     assert isinstance(OracleNarrator(), Narrator)
@@ -114,9 +117,9 @@ def test_majority_vote_breaks_ties_by_first_seen():
 
 
 def test_factory_builds_the_oracle_by_default():
-    assert isinstance(make_narrator(NarratorConfig()), OracleNarrator)
-    with pytest.raises(Exception, match=r"did you mean|Valid"):
-        NarratorConfig(kind="orcale")
+    assert isinstance(make_narrator(NarrateConfig()), OracleNarrator)
+    with pytest.raises(UnknownNameError, match=r"Did you mean 'oracle'"):
+        NarrateConfig(narrator="orcale")
 
 
 def test_narrates_rollout_engine_results_one_label_per_replan_step():

@@ -20,7 +20,6 @@ from vlasteer.chat.openai_chat import ChatConfig
 from vlasteer.narrator import NarrationResult
 from vlasteer.narrator import Narrator
 from vlasteer.narrator import NarratorEpisode
-from vlasteer.narrators import NarratorConfig
 from vlasteer.narrators import make_narrator
 from vlasteer.narrators.vlm import VLMNarrator
 from vlasteer.narrators.vlm import VLMNarratorConfig
@@ -28,6 +27,7 @@ from vlasteer.narrators.vlm import parse_decomposition
 from vlasteer.narrators.vlm import parse_labels
 from vlasteer.narrators.vlm import sample_indices
 from vlasteer.narrators.vlm import spread_labels
+from vlasteer.phases.schema import NarrateConfig
 from vlasteer.testing.openai_server import FakeChatServer
 from vlasteer.testing.openai_server import Reply
 
@@ -196,9 +196,7 @@ def test_a_server_that_dies_gives_clear_errors_and_no_hang():
 
 def test_factory_and_protocol():
     with FakeChatServer(responder=FakeVLM()) as server:
-        built = make_narrator(
-            NarratorConfig(kind="vlm", vlm=VLMNarratorConfig(chat=ChatConfig(base_url=server.url)))
-        )
+        built = make_narrator(NarrateConfig(narrator="vlm", endpoint=server.url, model="m"))
         assert isinstance(built, Narrator)
         assert len(built.narrate([episode(1)]).narrations) == 1
 

@@ -11,10 +11,10 @@ from vlasteer.errors import ConfigError
 from vlasteer.errors import UnknownNameError
 from vlasteer.perturber import Perturber
 from vlasteer.perturber import PerturberError
-from vlasteer.perturbers import PerturberConfig
 from vlasteer.perturbers import make_perturber
 from vlasteer.perturbers.grammar import GrammarConfig
 from vlasteer.perturbers.grammar import GrammarPerturber
+from vlasteer.phases.schema import SearchConfig
 
 COLOURS = {
     "red",
@@ -124,7 +124,8 @@ def _check_meaning(seed_phrase: str, rewrite: str, grammar: GrammarPerturber) ->
 
 
 def test_meaning_is_kept_on_every_tabletop_task(grammar):
-    tabletop = pytest.importorskip("vlasteer.envs.tabletop")
+    from vlasteer.envs import tabletop
+
     for task in tabletop.TASKS.values():
         sequence = [s for s in task.subtasks for _ in range(2)]
         for mode in ("trajectory", "phrase"):
@@ -233,9 +234,9 @@ def test_vocabulary_with_a_form_naming_two_categories_is_rejected(tmp_path):
 
 
 def test_factory():
-    assert isinstance(make_perturber(PerturberConfig()), GrammarPerturber)
-    with pytest.raises(UnknownNameError):
-        PerturberConfig(kind="gramar")
+    assert isinstance(make_perturber(SearchConfig()), GrammarPerturber)
+    with pytest.raises(UnknownNameError, match=r"Did you mean 'grammar'"):
+        SearchConfig(perturber="gramar")
 
 
 def test_long_lines_parse_quickly_and_mismatched_gaps_are_left_alone(grammar):

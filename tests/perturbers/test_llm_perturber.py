@@ -11,11 +11,11 @@ import pytest
 from vlasteer.chat.openai_chat import ChatConfig
 from vlasteer.perturber import Perturber
 from vlasteer.perturber import PerturberError
-from vlasteer.perturbers import PerturberConfig
 from vlasteer.perturbers import make_perturber
 from vlasteer.perturbers.llm import LLMPerturber
 from vlasteer.perturbers.llm import LLMPerturberConfig
 from vlasteer.perturbers.llm import parse_rewrites
+from vlasteer.phases.schema import SearchConfig
 from vlasteer.testing.openai_server import FakeChatServer
 from vlasteer.testing.openai_server import Reply
 
@@ -181,10 +181,12 @@ def test_custom_prompt_and_factory(tmp_path):
     path = tmp_path / "perturb.txt"
     path.write_text("Rewrite $n times:\n$sequence\nas JSON.")
     with FakeChatServer(script=[json.dumps(good(3))]) as server:
-        config = PerturberConfig(
-            kind="llm",
-            llm=LLMPerturberConfig(chat=ChatConfig(base_url=server.url), trajectory_prompt=str(path)),
+        custom = LLMPerturber(
+            LLMPerturberConfig(chat=ChatConfig(base_url=server.url), trajectory_prompt=str(path))
         )
-        built = make_perturber(config)
-        assert len(built.perturb(SEQ, TASK, 3)) == 3
+        assert len(custom.perturb(SEQ, TASK, 3)) == 3
+        # the search stage's factory: the run's search.endpoint and search.model
+        built = make_perturber(SearchConfig(perturber="llm", endpoint=server.url, model="m"))
+        assert isinstance(built, LLMPerturber)
+        assert (built.config.chat.base_url, built.config.chat.model) == (server.url, "m")
     assert re.match(r"Rewrite 3 times:\n1\. pick up", server.requests[0].text())

@@ -36,13 +36,12 @@ def _tiny(run: Path, rounds: int):
 
 
 def test_rounds_narrate_the_lfps_own_rollouts_and_a_rerun_redoes_nothing(tmp_path: Path) -> None:
+    from vlasteer import cli
     from vlasteer.phases.narrate import collect_exp
     from vlasteer.phases.narrate import narrate
-    from vlasteer.phases.sft import run_sft
     from vlasteer.phases.rundir import lfp_digest
     from vlasteer.phases.rundir import open_run
-
-    from vlasteer import cli
+    from vlasteer.phases.sft import run_sft
 
     run = open_run(_tiny(tmp_path / "run", rounds=2))
     collect_exp(run)
@@ -92,8 +91,8 @@ def test_rounds_narrate_the_lfps_own_rollouts_and_a_rerun_redoes_nothing(tmp_pat
 def test_zero_rounds_is_the_papers_single_pass(tmp_path: Path) -> None:
     from vlasteer.phases.narrate import collect_exp
     from vlasteer.phases.narrate import narrate
-    from vlasteer.phases.sft import run_sft
     from vlasteer.phases.rundir import open_run
+    from vlasteer.phases.sft import run_sft
 
     run = open_run(_tiny(tmp_path / "run", rounds=0))
     collect_exp(run)

@@ -165,10 +165,10 @@ def test_bad_executor_config_is_explained():
 
 def test_rollouts_over_an_openpi_server_match_in_process_and_stop_when_it_goes_down():
     # remote workers talk to a VLA server by URL: a loopback server stands in for the GPU machine
-    openpi = pytest.importorskip("vlasteer.vlas.openpi")
     from vlasteer.rollouts.rollout import RolloutConfig
     from vlasteer.rollouts.rollout import VLAUnavailableError
     from vlasteer.rollouts.rollout import run_episodes
+    from vlasteer.vlas import openpi
 
     specs = point_specs(8)
     ref = run_episodes(PointReachEnv(4), PromptedPointVLA(), TaskInstruction(), specs, progress=False)

@@ -265,7 +265,7 @@ def test_reset_failures_are_retried_then_reported():
 
 
 def test_engine_drives_the_real_tabletop_batch_independently():
-    tabletop = pytest.importorskip("vlasteer.envs.tabletop")
+    from vlasteer.envs import tabletop
 
     @dataclasses.dataclass
     class SeededNoiseVLA:

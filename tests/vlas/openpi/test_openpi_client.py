@@ -310,8 +310,8 @@ def test_adapter_input_errors_stay_input_errors():
 
 
 def test_a_tabletop_episode_runs_over_the_wire():
-    tabletop = pytest.importorskip("vlasteer.envs.tabletop")
     from vlasteer.environment import EpisodeSpec
+    from vlasteer.envs import tabletop
 
     env = tabletop.TabletopEnv(num_envs=3)
     task = next(iter(tabletop.TASKS))
