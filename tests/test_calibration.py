@@ -9,7 +9,6 @@ import warnings
 import numpy as np
 import pytest
 
-from vlasteer.calibration import CalibrationConfig
 from vlasteer.calibration import CalibrationWarning
 from vlasteer.calibration import ConformalCalibrator
 from vlasteer.calibration import ImprovementGate
@@ -28,6 +27,7 @@ from vlasteer.calibration import pac_rank
 from vlasteer.errors import ConfigError
 from vlasteer.errors import UnknownNameError
 from vlasteer.errors import VlasteerError
+from vlasteer.phases.schema import CalibrateConfig
 
 ALPHAS = (0.05, 0.10, 0.15, 0.20, 0.25, 0.30, 0.35, 0.40)
 
@@ -320,36 +320,104 @@ def test_mondrian_json_round_trip(tmp_path):
 def test_calibrator_seam_follows_its_config():
     rng = np.random.default_rng(8)
     s, d = rng.normal(size=100), rng.normal(size=100)
-    t = ConformalCalibrator().fit(s, d)
+    t = ConformalCalibrator(CalibrateConfig()).fit(s, d)
     assert isinstance(t, Threshold)
     assert t.alpha == 0.1
     assert t.method == "conformal"
-    pac = ConformalCalibrator(CalibrationConfig(method="pac", delta=0.05)).fit(s, d, alpha=0.3)
+    pac = ConformalCalibrator(CalibrateConfig(method="pac", delta=0.05)).fit(s, d, alpha=0.3)
     assert (pac.method, pac.alpha, pac.delta) == ("pac", 0.3, 0.05)
-    per_task = ConformalCalibrator(CalibrationConfig(per_task=True))
+    per_task = ConformalCalibrator(CalibrateConfig(per_task=True))
     with pytest.raises(ConfigError, match="groups"):
         per_task.fit(s, d)
     assert isinstance(per_task.fit(s, d, groups=["x"] * 100), MondrianThreshold)
-    both = ConformalCalibrator(CalibrationConfig(per_task=True, method="pac")).fit(s, d, groups=["x"] * 100)
+    both = ConformalCalibrator(CalibrateConfig(per_task=True, method="pac")).fit(s, d, groups=["x"] * 100)
     assert both.per_group["x"] == conformal_threshold(s, d, 0.1, method="pac")
     with pytest.raises(ConfigError, match="alpha"):
-        CalibrationConfig(alpha=1.2)
+        CalibrateConfig(alpha=1.2)
     with pytest.raises(UnknownNameError):
-        CalibrationConfig(fallback="global")
+        CalibrateConfig(fallback="global")
 
 
-def test_config_is_a_cli():
-    from vlasteer.config import parse
+def test_per_task_is_a_flag_of_every_stage_command(tmp_path):
+    from vlasteer.phases.rundir import stage_config
 
-    config = parse(
-        CalibrationConfig, ["--alpha", "0.2", "--per-task", "--fallback", "pooled"], prog="c", description=""
-    )
+    argv = ["--run", str(tmp_path / "r"), "--calibrate.alpha", "0.2", "--calibrate.per-task"]
+    config = stage_config([*argv, "--calibrate.fallback", "pooled"], "vlasteer calibrate", "").calibrate
     assert (config.alpha, config.per_task, config.fallback, config.method) == (
         0.2,
         True,
         "pooled",
         "conformal",
     )
+    assert not stage_config(argv[:2], "vlasteer calibrate", "").calibrate.per_task  # off by default
+
+
+def _synthetic_calibration(tmp_path, monkeypatch, **calibrate):
+    """``run_calibrate`` on the quick preset with D_cal's rollouts and ψ replaced by fixed synthetic values:
+    per (condition, perturbation, task) 12 seeds, Δ̂ < 0 on sood1 and > 0 on sood2, ψ ~ N(task offset, 1)."""
+    import dataclasses
+
+    from vlasteer.phases import calibrate as stage
+    from vlasteer.phases.presets import PRESETS
+    from vlasteer.phases.rundir import RunDir
+
+    q = PRESETS["quick"]
+    run = RunDir(
+        dataclasses.replace(q, run=tmp_path / "run", calibrate=dataclasses.replace(q.calibrate, **calibrate))
+    )
+    offsets = {"cube_sort": 0.0, "marker_block": 3.0}  # ψ runs higher on marker_block: one q̂ fits neither
+
+    def paired_delta(run_, name, combos, n, prefix, steered_prefix=None):
+        return [
+            {
+                "condition": c,
+                "perturbation": p,
+                "task": t,
+                "delta_hat": -0.5 if p == "sood1" else 0.25,
+                "seeds": list(range(100 * k, 100 * k + 12)),
+            }
+            for k, (c, p, t) in enumerate(combos)
+        ]
+
+    def psi(run_, specs):
+        rng = np.random.default_rng(0)
+        return np.array([offsets[s.task] + rng.normal() for s in specs])
+
+    monkeypatch.setattr(stage, "paired_delta", paired_delta)
+    monkeypatch.setattr(stage, "psi", psi)
+    stage.run_calibrate(run)
+    rows = json.loads(run.path("datasets", "D_cal.json").read_text())["rows"]
+    return run, rows
+
+
+def test_the_stage_calibrates_through_the_seam_and_its_default_is_the_papers_rule(tmp_path, monkeypatch):
+    run, rows = _synthetic_calibration(tmp_path, monkeypatch)
+    scores, deltas = [r["score"] for r in rows], [r["delta_hat"] for r in rows]
+    saved = json.loads(run.threshold_path.read_text())
+    assert saved == conformal_threshold(scores, deltas, 0.25).to_json()  # the same q̂ as before the seam
+    assert run.stages()["calibrate"]["q_hat"] == saved["q_hat"]
+
+
+def test_per_task_calibration_gives_each_task_its_own_threshold_and_the_gate_uses_it(tmp_path, monkeypatch):
+    run, rows = _synthetic_calibration(tmp_path, monkeypatch, per_task=True)
+    t = load_threshold(run.threshold_path)
+    assert isinstance(t, MondrianThreshold)
+    for task in ("cube_sort", "marker_block"):
+        mine = [r for r in rows if r["task"] == task]
+        own = conformal_threshold([r["score"] for r in mine], [r["delta_hat"] for r in mine], 0.25)
+        assert t.per_group[task] == own
+        assert run.stages()["calibrate"]["per_task"][task]["q_hat"] == own.q_hat
+    q_cube, q_marker = t.per_group["cube_sort"].q_hat, t.per_group["marker_block"].q_hat
+    assert q_cube < q_marker
+    # the gate sees the episode's instruction (any paraphrase, calibrated or not) and applies its task's q̂
+    between = (q_cube + q_marker) / 2
+    for pert in ("nominal", "sood3"):
+        prompts = [run.instruction("cube_sort", pert), run.instruction("marker_block", pert)]
+        assert t.steer([between, between], prompts).tolist() == [True, False]
+    gate = ImprovementGate(
+        features=lambda obs, tasks: np.full((len(tasks), 1), between), head=_SumHead(), threshold=t
+    )
+    assert gate(None, [run.instruction("cube_sort"), run.instruction("marker_block")]) == [True, False]
 
 
 class _SumHead:

@@ -33,8 +33,8 @@ from dataclasses import dataclass
 from dataclasses import field
 from fractions import Fraction
 from pathlib import Path
+from typing import TYPE_CHECKING
 from typing import Any
-from typing import Literal
 from typing import Protocol
 from typing import runtime_checkable
 
@@ -44,6 +44,9 @@ from vlasteer.config import write_json
 from vlasteer.errors import ConfigError
 from vlasteer.errors import VlasteerError
 from vlasteer.errors import check_name
+
+if TYPE_CHECKING:
+    from vlasteer.phases.schema import CalibrateConfig
 
 METHODS = ("conformal", "pac")
 FALLBACKS = ("never", "pooled")
@@ -255,6 +258,10 @@ class Threshold:
             warning=data.get("warning"),
         )
 
+    def summary(self) -> str:
+        """One line for reports: α, m harmful of n, k and q̂."""
+        return f"α={self.alpha}, m={self.m} harmful of n={self.n_cal}, k={self.k}, q̂={self.q_hat:.4g}"
+
     def save(self, path: str | Path) -> Path:
         return write_json(path, self.to_json())
 
@@ -275,6 +282,9 @@ class MondrianThreshold:
     """The threshold calibrated on all examples, used by the "pooled" fallback."""
     fallback: str = "never"
     """"never" or "pooled": what groups without a usable threshold of their own do."""
+    prompt_groups: Mapping[str, str] = field(default_factory=dict)
+    """Prompt text -> group, for gates that see the episode's instruction rather than its task name (every
+    paraphrase of a calibrated task maps to that task); a name not in it is taken as the group itself."""
 
     @property
     def alpha(self) -> float | None:
@@ -284,7 +294,22 @@ class MondrianThreshold:
     def method(self) -> str:
         return self.pooled.method
 
+    @property
+    def warning(self) -> str | None:
+        """The groups that cannot steer on their own threshold, and why (None when every group can)."""
+        found = [f"{g}: {t.warning}" for g, t in sorted(self.per_group.items()) if t.warning]
+        return "; ".join(found) or None
+
+    def summary(self) -> str:
+        """One line for reports: the rule and each group's q̂ (fallback groups named)."""
+        parts = ", ".join(
+            f"{g} q̂={t.q_hat:.4g} (m={t.m})" + ("" if not t.never_steers else f" -> {self.fallback}")
+            for g, t in sorted(self.per_group.items())
+        )
+        return f"per task (Mondrian), α={self.alpha}, fallback {self.fallback}: {parts}"
+
     def threshold_for(self, group: str) -> float:
+        group = self.prompt_groups.get(group, group)
         own = self.per_group.get(group)
         if own is not None and not own.never_steers:
             return own.q_hat
@@ -307,6 +332,7 @@ class MondrianThreshold:
             "fallback": self.fallback,
             "pooled": self.pooled.to_json(),
             "per_group": {g: t.to_json() for g, t in self.per_group.items()},
+            "prompt_groups": dict(self.prompt_groups),
         }
 
     @classmethod
@@ -316,6 +342,7 @@ class MondrianThreshold:
             per_group={str(g): Threshold.from_json(t) for g, t in data["per_group"].items()},
             pooled=Threshold.from_json(data["pooled"]),
             fallback=check_name("fallback", str(data["fallback"]), FALLBACKS),
+            prompt_groups={str(p): str(g) for p, g in (data.get("prompt_groups") or {}).items()},
         )
 
     def save(self, path: str | Path) -> Path:
@@ -477,32 +504,14 @@ class Calibrator(Protocol):
 
 
 @dataclass(frozen=True)
-class CalibrationConfig:
-    """How ``vlasteer calibrate`` turns (ψ, Δ̂) on D_cal into a steering threshold."""
-
-    alpha: float = 0.1
-    """Target false-positive rate P(steer | steering harmful); the paper uses 0.1."""
-    method: Literal["conformal", "pac"] = "conformal"
-    """"conformal": the paper's class-conditional quantile; "pac": FPR ≤ alpha with prob. ≥ 1 − delta."""
-    delta: float = 0.1
-    """PAC only: allowed probability that the calibration draw gives FPR > alpha."""
-    per_task: bool = False
-    """Mondrian calibration: a separate threshold for every task."""
-    fallback: Literal["never", "pooled"] = "never"
-    """Per-task only: a task without enough harmful examples refuses ("never") or uses the pooled threshold."""
-
-    def __post_init__(self) -> None:
-        _check_alpha(self.alpha, "alpha")
-        _check_alpha(self.delta, "delta")
-        check_name("calibration method", self.method, METHODS)
-        check_name("fallback", self.fallback, FALLBACKS)
-
-
-@dataclass(frozen=True)
 class ConformalCalibrator:
-    """The calibrator of the paper, with the PAC and per-task options of ``CalibrationConfig``."""
+    """The calibrator of the paper, with the PAC and per-task (Mondrian) options of the run's ``calibrate``.
 
-    config: CalibrationConfig = field(default_factory=CalibrationConfig)
+    ``config`` is a ``phases.schema.CalibrateConfig`` (its ``alpha``, ``method``, ``delta``, ``per_task`` and
+    ``fallback``; the held-out combinations and N_cal are the stage's). ``vlasteer calibrate`` fits through it.
+    """
+
+    config: CalibrateConfig
 
     def fit(
         self, scores: Any, delta_hat: Any, alpha: float | None = None, groups: Any = None

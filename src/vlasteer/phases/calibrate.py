@@ -2,18 +2,25 @@
 
     vlasteer calibrate --run runs/x                          # α = 0.1, the paper's rule
     vlasteer calibrate --run runs/x --calibrate.alpha 0.2 --calibrate.method pac
+    vlasteer calibrate --run runs/x --calibrate.per-task     # Mondrian: one q̂ per task
 
 D_cal comes from combinations (visual condition × paraphrase × training task) that neither π^RFT nor ψ
 was trained on (``calibrate.conditions`` × ``calibrate.perturbations``). Per combination, N_cal steered
 rollouts (π^RFT closed loop) from seeds S + i and N_cal independent base rollouts (task instruction) from
 seeds S + 50000 + i give the combination's Δ̂; each steered rollout's o_0 is one calibration example
-X = (o_0, task) with s = ψ(X) and that Δ̂, so Y = 1{Δ̂ ≥ 0}. ``conformal_threshold`` at α gives q̂
-(k = ⌈(m + 1)(1 − α)⌉ over the m harmful scores; +inf with a warning when k > m), saved with α, m, k and
+X = (o_0, task) with s = ψ(X) and that Δ̂, so Y = 1{Δ̂ ≥ 0}. The Calibrator seam
+(``calibration.ConformalCalibrator`` with the run's ``calibrate`` config) gives q̂ at α (conformal:
+k = ⌈(m + 1)(1 − α)⌉ over the m harmful scores; +inf with a warning when k > m), saved with α, m, k and
 every score to ``RUN/threshold.json``; the rows go to ``RUN/datasets/D_cal.json``.
+
+With ``--calibrate.per-task`` (Mondrian) each training task gets its own q̂ from its own rows, and the gate
+uses its episode's task's (``calibration.MondrianThreshold``: threshold.json then holds one threshold per
+task, the pooled one for ``--calibrate.fallback pooled``, and which instruction belongs to which task).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import sys
 import time
@@ -100,7 +107,8 @@ def paired_delta(
 def run_calibrate(run: RunDir, steered_prefix: str = "calibrate") -> dict:
     """D_cal and q̂ at ``calibrate.alpha``; ``steered_prefix`` names the steered arm's store jobs."""
     from vlasteer.calibration import CalibrationWarning
-    from vlasteer.calibration import conformal_threshold
+    from vlasteer.calibration import ConformalCalibrator
+    from vlasteer.calibration import MondrianThreshold
 
     t0 = time.perf_counter()
     c = run.config
@@ -128,20 +136,41 @@ def run_calibrate(run: RunDir, steered_prefix: str = "calibrate") -> dict:
     deltas = np.array([r["delta_hat"] for r in rows])
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", CalibrationWarning)
-        threshold = conformal_threshold(scores, deltas, cal.alpha, method=cal.method, delta=cal.delta)
+        threshold = ConformalCalibrator(cal).fit(scores, deltas, groups=[r["task"] for r in rows])
     for w in caught:
         print(f"calibrate: warning: {w.message}", file=sys.stderr)
+    if isinstance(threshold, MondrianThreshold):
+        threshold = dataclasses.replace(threshold, prompt_groups=prompt_groups(run, threshold.per_group))
+        outputs = {
+            "per_task": {g: {"q_hat": t.q_hat, "m": t.m, "k": t.k} for g, t in threshold.per_group.items()}
+        }
+    else:
+        outputs = {"q_hat": threshold.q_hat, "m": threshold.m, "k": threshold.k}
     threshold.save(run.threshold_path)
     write_json(run.path("datasets", "D_cal.json"), {"combinations": per_combo, "rows": rows})
-    run.mark_finished(
-        "calibrate", time.perf_counter() - t0, q_hat=threshold.q_hat, m=threshold.m, k=threshold.k
-    )
-    print(
-        f"calibrate: α={cal.alpha} m={threshold.m} harmful of {threshold.n_cal}, k={threshold.k}, "
-        f"q̂={threshold.q_hat:.4f} -> {run.threshold_path}",
-        file=sys.stderr,
-    )
+    run.mark_finished("calibrate", time.perf_counter() - t0, **outputs)
+    if isinstance(threshold, MondrianThreshold):
+        print(f"calibrate: {threshold.summary()} -> {run.threshold_path}", file=sys.stderr)
+    else:
+        print(
+            f"calibrate: α={cal.alpha} m={threshold.m} harmful of {threshold.n_cal}, k={threshold.k}, "
+            f"q̂={threshold.q_hat:.4f} -> {run.threshold_path}",
+            file=sys.stderr,
+        )
     return threshold.to_json()
+
+
+def prompt_groups(run: RunDir, tasks) -> dict[str, str]:
+    """Every instruction of each calibrated task (each of the benchmark's perturbations) -> that task.
+
+    The gate sees an episode's instruction, not its task name; this map lets a per-task threshold find the
+    task. An instruction two tasks share is left out, so it takes the fallback rather than a wrong task's q̂.
+    """
+    seen: dict[str, set[str]] = {}
+    for task in tasks:
+        for pert in run.benchmark.perturbations:
+            seen.setdefault(run.instruction(task, pert), set()).add(task)
+    return {text: next(iter(owners)) for text, owners in sorted(seen.items()) if len(owners) == 1}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

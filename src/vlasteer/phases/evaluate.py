@@ -379,7 +379,7 @@ def experiment_e4(run: RunDir, res: dict) -> Experiment | None:
     thresholds = {"NR": Threshold.fixed(-math.inf), "RFT": Threshold.fixed(0.0), "CP": threshold}
     conf_rows, conf_series = [], {}
     for name, t in thresholds.items():
-        cm = confusion(scores, deltas, t).to_dict()
+        cm = confusion(scores, deltas, t, groups=[r["spec"].task for r in rows]).to_dict()
         conf_series[name] = cm
         conf_rows.append(
             (
@@ -438,8 +438,7 @@ def experiment_e4(run: RunDir, res: dict) -> Experiment | None:
             }
         )
     notes = [
-        f"Threshold from `vlasteer calibrate`: α={threshold.alpha}, m={threshold.m} harmful of n={threshold.n_cal}, "
-        f"k={threshold.k}, q̂={threshold.q_hat:.4g}.",
+        f"Threshold from `vlasteer calibrate`: {threshold.summary()}.",
         "Confusion: one test example per evaluation episode (ψ of its o_0) labelled by its combination's Δ̂ = "
         "success(NR) − success(VLA) on the same seeds; positive = steering helpful (Δ̂ ≥ 0).",
         f"α sweep: D_cal ∪ evaluation examples, {e.sweep_splits} random calibration/test splits stratified by combination.",
