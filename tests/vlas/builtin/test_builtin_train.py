@@ -13,7 +13,7 @@ from vlasteer.errors import VlasteerError
 from vlasteer.vlas.builtin import load_builtin_vla
 from vlasteer.vlas.builtin.policy import save_checkpoint
 from vlasteer.vlas.builtin.train import PRESETS
-from vlasteer.vlas.builtin.train import TrainConfig
+from vlasteer.vlas.builtin.train import VLATrainConfig
 from vlasteer.vlas.builtin.train import train
 
 torch.set_num_threads(1)
@@ -58,9 +58,9 @@ def test_training_is_deterministic_from_its_seed() -> None:
 
 def test_bad_configs_and_data_are_rejected() -> None:
     with pytest.raises(ConfigError, match="steps"):
-        TrainConfig(steps=0)
+        VLATrainConfig(steps=0)
     with pytest.raises(ConfigError, match="no demonstrations"):
-        TrainConfig(task_episodes=0, subtask_episodes=0)
+        VLATrainConfig(task_episodes=0, subtask_episodes=0)
     demos = tiny_demos()
     demos["agent_image"] = demos["agent_image"][:, :32]
     with pytest.raises(VlasteerError, match="agent_image"):

@@ -41,7 +41,7 @@ TRAIN_SEED_SPACE = 1_000_000
 
 
 @dataclass(frozen=True)
-class TrainConfig:
+class VLATrainConfig:
     """Behaviour cloning of the built-in VLA."""
 
     out: Path = Path("runs/vla/tabletop_vla.pt")
@@ -109,9 +109,9 @@ class TrainConfig:
             )
 
 
-PRESETS: dict[str, TrainConfig] = {
-    "default": TrainConfig(),
-    "debug": TrainConfig(
+PRESETS: dict[str, VLATrainConfig] = {
+    "default": VLATrainConfig(),
+    "debug": VLATrainConfig(
         task_episodes=1, subtask_episodes=1, steps=2, batch_size=8, val_fraction=0.0, progress=False
     ),
 }
@@ -120,7 +120,7 @@ PRESETS: dict[str, TrainConfig] = {
 # ----------------------------------------------------------------------------- data
 
 
-def collect_training_demos(cfg: TrainConfig) -> tuple[dict[str, Any], dict[str, Any]]:
+def collect_training_demos(cfg: VLATrainConfig) -> tuple[dict[str, Any], dict[str, Any]]:
     """Run the scripted expert in the VLA's scene and return (demos, data summary).
 
     demos: agent_image (N,S,S,3) uint8, wrist_image (N,S,S,3) uint8, state (N,D) float32,
@@ -289,7 +289,7 @@ def augment_images(images: torch.Tensor, gen: torch.Generator, spatial: bool) ->
 
 
 def train(
-    cfg: TrainConfig, demos: dict[str, Any], *, encoder: PromptEncoder | None = None
+    cfg: VLATrainConfig, demos: dict[str, Any], *, encoder: PromptEncoder | None = None
 ) -> tuple[VLANet, dict[str, Any]]:
     """Behaviour-clone a ``VLANet`` on ``demos``; return it with a training summary."""
     n = check_demos(demos, cfg.image_size)
@@ -394,7 +394,7 @@ def train(
 
 def main(argv: list[str] | None = None) -> int:
     cfg = parse(
-        TrainConfig,
+        VLATrainConfig,
         argv,
         prog="vlasteer train-vla",
         description="Behaviour-clone the built-in VLA on scripted-expert demos in its training scene.",
