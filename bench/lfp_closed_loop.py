@@ -6,7 +6,7 @@ seeds (paired), above the VLA's training seed space, in each condition asked for
 with binomial standard errors; infrastructure errors are excluded and counted.
 
 Usage (LFP from ``vlasteer sft`` or ``bench/lfp_builtin.py --save DIR``):
-    OMP_NUM_THREADS=1 python bench/lfp_closed_loop.py --lfp RUN/checkpoints/lfp_sft --json docs/results/lfp_closed_loop.json
+    OMP_NUM_THREADS=1 python bench/lfp_closed_loop.py --lfp RUN/checkpoints/sft --json docs/results/lfp_closed_loop.json
 """
 
 from __future__ import annotations

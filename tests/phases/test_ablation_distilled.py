@@ -23,7 +23,7 @@ from vlasteer.phases import ablation
 from vlasteer.phases.presets import PRESETS
 from vlasteer.phases.rundir import RunDir
 from vlasteer.phases.rundir import lfp_digest
-from vlasteer.phases.schema import AblationConfig
+from vlasteer.phases.schema_evaluate import AblationConfig
 from vlasteer.results import Cell
 from vlasteer.results import Experiment
 from vlasteer.results import Table

@@ -17,8 +17,8 @@ from vlasteer.language_policy import LanguageDataset
 from vlasteer.phases import scaling
 from vlasteer.phases.presets import PRESETS
 from vlasteer.phases.rundir import RunDir
-from vlasteer.phases.schema import EvaluateConfig
-from vlasteer.phases.schema import ScalingConfig
+from vlasteer.phases.schema_evaluate import EvaluateConfig
+from vlasteer.phases.schema_evaluate import ScalingConfig
 
 # two (task, context) pairs; pair 0 has 3 successful episodes of 4 replan steps, pair 1 only 2 of 3 steps
 EPISODES = {(0, 0): 4, (0, 1): 4, (0, 2): 4, (1, 0): 3, (1, 1): 3}

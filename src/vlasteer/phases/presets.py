@@ -22,19 +22,19 @@ from pathlib import Path
 from vlasteer.improvement_head import ImprovementHeadConfig
 from vlasteer.language_policy import train_preset
 from vlasteer.phases.best_arm import BestArmConfig
-from vlasteer.phases.schema import AblationConfig
 from vlasteer.phases.schema import CalibrateConfig
-from vlasteer.phases.schema import EvaluateConfig
 from vlasteer.phases.schema import ExpConfig
 from vlasteer.phases.schema import HeadLabelConfig
-from vlasteer.phases.schema import LatencyConfig
 from vlasteer.phases.schema import NarrateConfig
 from vlasteer.phases.schema import PipelineConfig
 from vlasteer.phases.schema import RFTConfig
-from vlasteer.phases.schema import ScalingConfig
 from vlasteer.phases.schema import SearchConfig
 from vlasteer.phases.schema import SFTConfig
 from vlasteer.phases.schema import VLASFTConfig
+from vlasteer.phases.schema_evaluate import AblationConfig
+from vlasteer.phases.schema_evaluate import EvaluateConfig
+from vlasteer.phases.schema_evaluate import LatencyConfig
+from vlasteer.phases.schema_evaluate import ScalingConfig
 
 
 def _quick() -> PipelineConfig:
