@@ -240,16 +240,29 @@ def test_a_snapshot_with_the_flat_evaluate_layout_loads_into_the_groups(tmp_path
     assert load_snapshot(tmp_path / "config.json") == PRESETS["demo"]
 
 
-def test_empty_name_tuples_are_the_benchmarks_own() -> None:
+def test_names_left_empty_are_the_benchmarks_own() -> None:
     from vlasteer.envs.registry import get_benchmark
+    from vlasteer.phases.schema_evaluate import EvaluateConfig
 
     for env, cfg in (("tabletop", PipelineConfig()), ("libero", PRESETS["libero-ood"])):
         bench = get_benchmark(env)
         assert cfg.exp.tasks == bench.train_tasks
+        assert cfg.exp.condition == cfg.evaluate.compose_condition == bench.lfp_condition
+        assert cfg.search.contexts == (f"{bench.lfp_condition}/nominal",)
+        assert cfg.calibrate.conditions == bench.held_out_conditions
+        assert cfg.evaluate.scaling.visual == bench.held_out_conditions[0]
         assert cfg.evaluate.perturbations == bench.perturbations
         assert cfg.evaluate.compose_tasks == bench.compose_tasks
-    assert PipelineConfig().evaluate.conditions == get_benchmark("tabletop").conditions
-    assert ExpConfig().tasks == ()  # the schema itself names no benchmark's tasks
+    tabletop = PipelineConfig()
+    assert tabletop.evaluate.conditions == get_benchmark("tabletop").conditions
+    # the tabletop's defaults are what they were before the schema stopped naming them
+    assert (tabletop.exp.condition, tabletop.search.contexts) == ("viewpoint", ("viewpoint/nominal",))
+    assert tabletop.calibrate.conditions == ("viewpoint_distractors", "distractors", "lighting")
+    # the schema itself names no benchmark's tasks or scenes
+    assert (ExpConfig().tasks, ExpConfig().condition, EvaluateConfig().compose_condition) == ((), "", "")
+    # an explicit name is kept, and moves the defaults that follow the LFP's scene
+    moved = PipelineConfig(exp=ExpConfig(condition="lighting"))
+    assert (moved.search.contexts, moved.evaluate.compose_condition) == (("lighting/nominal",), "lighting")
 
 
 def test_the_schema_imports_no_benchmark() -> None:

@@ -96,6 +96,11 @@ class Benchmark:
     """Visual condition names (``EpisodeSpec.condition``)."""
     perturbations: tuple[str, ...]
     """``nominal`` and the SOOD paraphrase ids."""
+    lfp_condition: str
+    """The LFP's training scene, visually out of distribution for the VLA: the default of D_exp's scene, the
+    searched context, E2's scene (``PipelineConfig`` fills them in when left empty)."""
+    held_out_conditions: tuple[str, ...]
+    """Visual conditions neither π^RFT nor ψ trains in: calibration's default, and E3's visual setting (the first)."""
     openpi_adapter: str
     """The openpi observation adapter for this env's observations (``vla=openpi``)."""
     _instruction: Callable[[str, str], str]
@@ -136,6 +141,8 @@ def _tabletop() -> Benchmark:
         compose_tasks=tuple(COMPOSE_TASKS),
         conditions=tuple(CONDITIONS),
         perturbations=tuple(PERTURBATIONS),
+        lfp_condition="viewpoint",
+        held_out_conditions=("viewpoint_distractors", "distractors", "lighting"),
         openpi_adapter="tabletop",
         _instruction=_tabletop_instruction,
         _env=tabletop_env,
@@ -156,6 +163,8 @@ def _libero() -> Benchmark:
         compose_tasks=tuple(compose_tasks()),
         conditions=tuple(CONDITIONS),
         perturbations=tuple(PERTURBATIONS),
+        lfp_condition="visual_viewpoint",
+        held_out_conditions=("visual_scene", "visual_scene_viewpoint"),
         openpi_adapter="libero",
         _instruction=_libero_instruction,
         _env=libero_env,

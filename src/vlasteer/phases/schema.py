@@ -4,11 +4,14 @@ This file owns what a run's configuration *is* and what values are valid; the ev
 (``EvaluateConfig`` and its E3/E5/E6 groups) is ``phases/schema_evaluate.py``, the named presets are in
 ``phases/presets.py`` and the run snapshot's loading in ``phases/snapshot.py``.
 
-The schema is benchmark-neutral: a name tuple left empty (``exp.tasks``, ``evaluate.conditions``,
-``evaluate.perturbations``, ``evaluate.compose_tasks``) is filled from the chosen benchmark's record
-(``envs/registry.py``) when the ``PipelineConfig`` is built, and every name is checked against that
-benchmark. The remaining single-name defaults (``exp.condition = "viewpoint"`` and the like) are the
-tabletop's; the ``libero-ood`` preset sets each one for LIBERO.
+The schema is benchmark-neutral: a task or condition name left empty is filled from the chosen
+benchmark's record (``envs/registry.py``) when the ``PipelineConfig`` is built, and every name is then
+checked against that benchmark. Empty means: ``exp.tasks`` the benchmark's training tasks; ``exp.condition``,
+``search.contexts`` and ``evaluate.compose_condition`` its LFP training scene (``lfp_condition``);
+``calibrate.conditions`` its held-out conditions and ``evaluate.scaling.visual`` the first of them;
+``evaluate.conditions``, ``evaluate.perturbations`` and ``evaluate.compose_tasks`` all of its own. The
+snapshot holds the filled-in names. Paraphrase defaults (``sood1`` … ``sood4``) are the paper's ids, which
+every benchmark has.
 """
 
 from __future__ import annotations
@@ -70,8 +73,9 @@ class ExpConfig:
 
     tasks: tuple[str, ...] = ()
     """Training tasks: D_exp, search, RFT and the head use these (empty: the benchmark's training tasks)."""
-    condition: str = "viewpoint"
-    """Scene of D_exp: the LFP's training scene (visually out of distribution for the VLA)."""
+    condition: str = ""
+    """Scene of D_exp: the LFP's training scene, visually out of distribution for the VLA (empty: the
+    benchmark's, tabletop ``viewpoint``)."""
     rollouts: int = 50
     """K: base-VLA rollouts per task (the paper narrates K = 50 videos per task)."""
 
@@ -130,8 +134,9 @@ class SFTConfig:
 class SearchConfig(ChatEndpointConfig):
     """Interactive language search per (task, context) (``perturbers.make_perturber`` builds its perturber)."""
 
-    contexts: tuple[str, ...] = ("viewpoint/nominal",)
-    """Contexts searched, as CONDITION/PERTURBATION (the paper searches in the LFP's training scene)."""
+    contexts: tuple[str, ...] = ()
+    """Contexts searched, as CONDITION/PERTURBATION (empty: the LFP's training scene with the nominal
+    instruction, where the paper searches)."""
     candidates: int = 16
     """N: perturbations of the seed sequence (the seed itself is one more candidate)."""
     seed_rollouts: int = 8
@@ -149,8 +154,6 @@ class SearchConfig(ChatEndpointConfig):
         _positive(self, "candidates", "seed_rollouts")
         check_name("search.mode", self.mode, ("trajectory", "phrase", "static"))
         check_name("search.perturber", self.perturber, ("grammar", "llm"))
-        if not self.contexts:
-            raise ConfigError("search.contexts is empty; give at least one CONDITION/PERTURBATION")
         for c in self.contexts:
             parse_context(c)  # the form only; PipelineConfig checks the names against its benchmark
 
@@ -211,8 +214,9 @@ class VLASFTConfig:
 class CalibrateConfig:
     """Calibration of the improvement head on held-out combinations (``calibration.ConformalCalibrator``)."""
 
-    conditions: tuple[str, ...] = ("viewpoint_distractors", "distractors", "lighting")
-    """Held-out visual conditions (neither π^RFT nor ψ saw them)."""
+    conditions: tuple[str, ...] = ()
+    """Held-out visual conditions, which neither π^RFT nor ψ saw (empty: the benchmark's, tabletop
+    viewpoint_distractors, distractors, lighting)."""
     perturbations: tuple[str, ...] = ("sood1", "sood2", "sood3", "sood4")
     """Held-out paraphrases."""
     rollouts: int = 20
@@ -325,22 +329,29 @@ class PipelineConfig:
         self._check_benchmark_names()
 
     def _fill_benchmark_names(self) -> None:
-        """Empty name tuples become the benchmark's (a frozen dataclass, so set through ``object``)."""
+        """Empty names become the benchmark's (frozen dataclasses, so the filled copies are set through ``object``)."""
         bench = get_benchmark(self.env)
-        if not self.exp.tasks:
-            object.__setattr__(self, "exp", replace(self.exp, tasks=bench.train_tasks))
-        e = self.evaluate
-        filled = {
-            name: getattr(bench, source)
-            for name, source in (
-                ("conditions", "conditions"),
-                ("perturbations", "perturbations"),
-                ("compose_tasks", "compose_tasks"),
-            )
-            if not getattr(e, name)
-        }
-        if filled:
-            object.__setattr__(self, "evaluate", replace(e, **filled))
+        scene = self.exp.condition or bench.lfp_condition
+
+        def fill(section: str, **defaults: Any) -> None:
+            current = getattr(self, section)
+            empty = {k: v for k, v in defaults.items() if not getattr(current, k)}
+            if empty:
+                object.__setattr__(self, section, replace(current, **empty))
+
+        fill("exp", tasks=bench.train_tasks, condition=scene)
+        fill("search", contexts=(f"{scene}/nominal",))
+        fill("calibrate", conditions=bench.held_out_conditions)
+        fill(
+            "evaluate",
+            conditions=bench.conditions,
+            perturbations=bench.perturbations,
+            compose_tasks=bench.compose_tasks,
+            compose_condition=scene,
+        )
+        if not self.evaluate.scaling.visual:
+            scaling = replace(self.evaluate.scaling, visual=bench.held_out_conditions[0])
+            object.__setattr__(self, "evaluate", replace(self.evaluate, scaling=scaling))
 
     def _check_benchmark_names(self) -> None:
         bench = get_benchmark(self.env)

@@ -56,8 +56,9 @@ class ScalingConfig:
     sizes: tuple[int, ...] = (10, 30, 50)
     """Successful rollouts per (task, context) that π^RFT_s and π^VLA-SFT_s fine-tune on (each at most
     rft.rollouts = K'; at K' the run's own π^RFT and π^VLA-SFT are reused). Empty: no E3."""
-    visual: str = "viewpoint_distractors"
-    """E3's visual setting: a held-out visual condition, nominal instruction."""
+    visual: str = ""
+    """E3's visual setting: a held-out visual condition, nominal instruction (empty: the benchmark's first
+    held-out condition, tabletop viewpoint_distractors)."""
     semantic: str = "sood3"
     """E3's semantic setting: this paraphrase in the LFP's training scene (exp.condition)."""
     rollouts: int = 50
@@ -112,8 +113,8 @@ class EvaluateConfig:
     """Rollouts per (method, condition, perturbation, task); the paper uses 50 in simulation."""
     compose_tasks: tuple[str, ...] = ()
     """E2: unseen combinations of learned behaviours (empty: the benchmark's Compose tasks)."""
-    compose_condition: str = "viewpoint"
-    """E2's scene."""
+    compose_condition: str = ""
+    """E2's scene (empty: the run's exp.condition, the LFP's training scene)."""
     compose_rollouts: int = 50
     """Rollouts per (method, compose task)."""
     compose_methods: tuple[str, ...] = ("vla", "sft", "rft", "cp")
