@@ -3,6 +3,7 @@
     vlasteer demo                         # the `demo` preset into runs/demo (about 20 minutes on 2 CPU cores)
     vlasteer demo --quick                 # the `quick` preset into runs/quick (a few minutes; what CI runs)
     vlasteer demo --run runs/mine --evaluate.rollouts 20     # any pipeline flag works here too
+    vlasteer demo --preset paper --run runs/paper             # any preset (--config NAME is its alias)
 
 First the scripted expert runs a couple of episodes of every task (``RUN/expert/expert_success.json``,
 a sanity check of the benchmark, seconds), then ``vlasteer pipeline`` with the preset: D_exp, narrate,
@@ -20,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vlasteer.config import names_a_preset
 from vlasteer.config import parse
 from vlasteer.config import write_json
 from vlasteer.environment import EpisodeSpec
@@ -120,11 +122,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     if "--expert-only" in argv:
         argv.remove("--expert-only")
         return _expert_main(argv)
-    quick = "--quick" in argv
+    quick = "--quick" in argv  # `--quick` is `--preset quick`, as the README has always said
     argv = [a for a in argv if a != "--quick"]
-    preset = "quick" if quick else "demo"
-    if not any(a.startswith("--preset") for a in argv):
-        argv = ["--preset", preset, *argv]
+    if not names_a_preset(argv):
+        argv = ["--preset", "quick" if quick else "demo", *argv]
     from vlasteer.phases.pipeline import run_pipeline
     from vlasteer.phases.rundir import open_run
     from vlasteer.phases.rundir import stage_config
