@@ -75,7 +75,9 @@ def parse(
     if presets:
         name = _take_preset(argv) or default_preset or next(iter(presets))
         default = get_preset(presets, name)
-        description += f"\n\nPresets (--preset NAME, now {name!r}): {', '.join(presets)}."
+        description += (
+            f"\n\nPresets (--preset NAME, alias --config NAME; now {name!r}): {', '.join(presets)}."
+        )
     return tyro.cli(config_type, args=argv, prog=prog, description=description, default=default)
 
 
