@@ -1,4 +1,4 @@
-"""On-policy narration rounds in stage 3: π^SFT's own rollouts are narrated and learnt, resumably."""
+"""On-policy narration rounds in stage 3 (``vlasteer sft``): π^SFT's own rollouts are narrated and learnt, resumably."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from vlasteer.envs.tabletop import get_task
 from vlasteer.errors import ConfigError
 from vlasteer.language_policy import LanguageDataset
 from vlasteer.phases.presets import PRESETS
-from vlasteer.phases.presets import SFTStageConfig
+from vlasteer.phases.schema import SFTConfig
 
 
 def _tiny(run: Path, rounds: int):
@@ -36,16 +36,19 @@ def _tiny(run: Path, rounds: int):
 
 
 def test_rounds_narrate_the_lfps_own_rollouts_and_a_rerun_redoes_nothing(tmp_path: Path) -> None:
+    from vlasteer import cli
     from vlasteer.phases.narrate import collect_exp
     from vlasteer.phases.narrate import narrate
-    from vlasteer.phases.pipeline import run_sft
     from vlasteer.phases.rundir import lfp_digest
     from vlasteer.phases.rundir import open_run
+    from vlasteer.phases.sft import run_sft
 
     run = open_run(_tiny(tmp_path / "run", rounds=2))
     collect_exp(run)
     narrate(run)
-    first = run_sft(run)
+    # `vlasteer sft --run DIR` is the stage itself: the snapshot's rounds run, and stages.json records them
+    assert cli.main(["sft", "--run", str(run.root)]) == 0
+    first = run.stages()["sft"]
 
     assert [r["round"] for r in first["rounds"]] == [0, 1, 2]
     for name in ("sft_round0", "sft_round1", "sft"):
@@ -88,8 +91,8 @@ def test_rounds_narrate_the_lfps_own_rollouts_and_a_rerun_redoes_nothing(tmp_pat
 def test_zero_rounds_is_the_papers_single_pass(tmp_path: Path) -> None:
     from vlasteer.phases.narrate import collect_exp
     from vlasteer.phases.narrate import narrate
-    from vlasteer.phases.pipeline import run_sft
     from vlasteer.phases.rundir import open_run
+    from vlasteer.phases.sft import run_sft
 
     run = open_run(_tiny(tmp_path / "run", rounds=0))
     collect_exp(run)
@@ -103,6 +106,6 @@ def test_zero_rounds_is_the_papers_single_pass(tmp_path: Path) -> None:
 
 def test_a_negative_round_count_is_refused() -> None:
     with pytest.raises(ConfigError, match="onpolicy_rounds"):
-        SFTStageConfig(onpolicy_rounds=-1)
+        SFTConfig(onpolicy_rounds=-1)
     with pytest.raises(ConfigError, match="onpolicy_rollouts"):
-        SFTStageConfig(onpolicy_rollouts=0)
+        SFTConfig(onpolicy_rollouts=0)
