@@ -2,11 +2,13 @@
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/training_condition.py --run runs/demo --rollouts 50 \
         --json docs/results/training_condition.json
+    ... --seed-block development     # to compare designs on (choose nothing on evaluation or sealed)
+    ... --seed-block sealed          # a final run: appended to docs/results/sealed_runs.jsonl
 
 Takes a finished run directory (``vlasteer demo`` or ``vlasteer pipeline``) and rolls each method
 ``--rollouts`` times per training task in ``exp.condition`` with the nominal instruction, on fresh seeds
-(the evaluation block + 40 000: no stage, and not the evaluation's own E1 episodes, used them) that are
-the same for every method, so per-task differences are paired. Episodes go into the run's store under
+(the evaluate stage's seeds + 40 000 in ``--seed-block``, default evaluation: the E1 episodes do not use
+them) that are the same for every method, so per-task differences are paired. Episodes go into the run's store under
 ``bench/training_condition/...``, so an interrupted run resumes.
 
 Reports per task and pooled: success ± s.e. per method, and the paired differences RFT − SFT and
@@ -27,6 +29,9 @@ import numpy as np
 
 from vlasteer.config import write_json
 from vlasteer.environment import EpisodeSpec
+from vlasteer.ledger import add_seed_block_flags
+from vlasteer.ledger import bench_ledger
+from vlasteer.ledger import record_bench
 from vlasteer.phases.evaluate import source_factory
 from vlasteer.phases.presets import load_snapshot
 from vlasteer.phases.rundir import RunDir
@@ -58,14 +63,16 @@ def main() -> int:
         "--methods", default="vla,sft,rft", help="comma-separated, from vla, base, sft, rft, cp, nr"
     )
     ap.add_argument("--json", default="", help="write the table here")
+    add_seed_block_flags(ap)
     args = ap.parse_args()
+    ledger = bench_ledger(ap, args)
     import torch
 
     torch.set_num_threads(1)
     cfg = replace(load_snapshot(args.run / "config.json"), run=args.run)
     run = RunDir(cfg)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-    cond, first = cfg.exp.condition, stage_seed("evaluate", cfg.seed) + SEED_OFFSET
+    cond, first = cfg.exp.condition, stage_seed("evaluate", cfg.seed, args.seed_block) + SEED_OFFSET
     rollout = RolloutConfig(progress=False, rng_seed=cfg.seed)
     plan = [(m, t) for m in methods for t in cfg.exp.tasks]
     # the models' identity is in the job names: a copied or redone run never reuses these episodes
@@ -103,6 +110,8 @@ def main() -> int:
         "run": str(args.run),
         "condition": cond,
         "perturbation": "nominal",
+        "seed_block": args.seed_block,
+        "first_seed": first,
         "rollouts_per_task": args.rollouts,
         "methods": methods,
         "rows": rows,
@@ -115,6 +124,7 @@ def main() -> int:
         print("| " + " | ".join(cells) + " |")
     if args.json:
         write_json(args.json, out)
+    record_bench(ledger, "bench/training_condition", out, seed=cfg.seed, run=args.run)
     return 0
 
 

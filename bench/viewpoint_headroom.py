@@ -1,6 +1,7 @@
 """How much of the built-in VLA's loss in a camera/background change can language win back?
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/viewpoint_headroom.py --json docs/results/viewpoint_headroom.json
+    ... --seed-block development|sealed    # sealed: a final run, appended to docs/results/sealed_runs.jsonl
 
 For each variant of the LFP's training scene (the shipped ``viewpoint`` condition and the designs it was
 chosen from), every training task is rolled ``--episodes`` times with the task instruction and with the
@@ -24,6 +25,10 @@ from vlasteer.envs.tabletop import TRAIN_TASKS
 from vlasteer.envs.tabletop import TabletopConfig
 from vlasteer.envs.tabletop import TabletopEnv
 from vlasteer.envs.tabletop import conditions
+from vlasteer.ledger import add_seed_block_flags
+from vlasteer.ledger import bench_ledger
+from vlasteer.ledger import record_bench
+from vlasteer.phases.rundir import block_seed
 from vlasteer.rollouts.language_sources import OracleSubtasks
 from vlasteer.rollouts.language_sources import TaskInstruction
 from vlasteer.rollouts.rollout import run_episodes
@@ -44,7 +49,8 @@ VARIANTS: dict[str, dict] = {
     "viewpoint (shipped)": {},
 }
 SEED0 = 900_000
-"""Far from the VLA's demonstrations and every pipeline stage's seeds."""
+"""Far from the VLA's demonstrations and every pipeline stage's seeds (in the evaluation block; the other
+blocks move it by their offset, ``phases/rundir.block_seed``)."""
 
 
 def main() -> None:
@@ -52,7 +58,10 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=16, help="episodes per task, variant and prompting")
     ap.add_argument("--batch-size", type=int, default=128)
     ap.add_argument("--json", default="", help="write the table here")
+    add_seed_block_flags(ap)
     args = ap.parse_args()
+    ledger = bench_ledger(ap, args)
+    first = block_seed(SEED0, args.seed_block)
     torch.set_num_threads(1)
     vla = load_builtin_vla(None)
     shipped = conditions.CONDITIONS["viewpoint"]
@@ -62,7 +71,7 @@ def main() -> None:
         name = "viewpoint" if not change else "bench_" + label.split(" ")[0]
         conditions.CONDITIONS[name] = dataclasses.replace(shipped, name=name, **change)
         specs = [
-            EpisodeSpec(t, name, SEED0 + i, "nominal") for t in TRAIN_TASKS for i in range(args.episodes)
+            EpisodeSpec(t, name, first + i, "nominal") for t in TRAIN_TASKS for i in range(args.episodes)
         ]
         t0 = time.time()
         rates = {}
@@ -84,8 +93,16 @@ def main() -> None:
         }
         rows.append(row)
         print(f"{label:45s} instruction {row['mean_instruction']:.2f}  oracle {row['mean_oracle']:.2f}")
+    out = {
+        "episodes_per_task": args.episodes,
+        "seed_block": args.seed_block,
+        "first_seed": first,
+        "tasks": list(TRAIN_TASKS),
+        "rows": rows,
+    }
     if args.json:
-        write_json(args.json, {"episodes_per_task": args.episodes, "tasks": list(TRAIN_TASKS), "rows": rows})
+        write_json(args.json, out)
+    record_bench(ledger, "bench/viewpoint_headroom", out, seed=0)
 
 
 if __name__ == "__main__":

@@ -3,6 +3,7 @@
     vlasteer demo                         # the `demo` preset into runs/demo (about 20 minutes on 2 CPU cores)
     vlasteer demo --quick                 # the `quick` preset into runs/quick (a few minutes; what CI runs)
     vlasteer demo --run runs/mine --evaluate.rollouts 20     # any pipeline flag works here too
+    vlasteer demo --run runs/demo-final --final   # a final run: the sealed seed block, one ledger line
 
 First the scripted expert runs a couple of episodes of every task (``RUN/expert/expert_success.json``,
 a sanity check of the benchmark, seconds), then ``vlasteer pipeline`` with the preset: D_exp, narrate,
@@ -120,17 +121,27 @@ def main(argv: Sequence[str] | None = None) -> int:
     if "--expert-only" in argv:
         argv.remove("--expert-only")
         return _expert_main(argv)
+    from vlasteer.ledger import final_flags
+    from vlasteer.ledger import resolve_ledger
+    from vlasteer.phases.pipeline import record_final
+    from vlasteer.phases.pipeline import run_pipeline
+    from vlasteer.phases.pipeline import start_final
+    from vlasteer.phases.rundir import open_run
+    from vlasteer.phases.rundir import stage_config
+
+    command = ["vlasteer", "demo", *argv]
+    flags = final_flags(argv)
+    ledger = resolve_ledger(flags.ledger) if flags.final else None
+    argv = flags.argv
     quick = "--quick" in argv
     argv = [a for a in argv if a != "--quick"]
     preset = "quick" if quick else "demo"
     if not any(a.startswith("--preset") for a in argv):
         argv = ["--preset", preset, *argv]
-    from vlasteer.phases.pipeline import run_pipeline
-    from vlasteer.phases.rundir import open_run
-    from vlasteer.phases.rundir import stage_config
-
-    cfg = stage_config(argv, "vlasteer demo", __doc__.split("\n\n")[0], require_run=False)
+    cfg = stage_config(argv, "vlasteer demo", __doc__.split("\n\n")[0], require_run=False, final=flags.final)
     run = open_run(cfg)
+    if ledger is not None:
+        start_final(run, argv, command, preset)
     expert = run.path("expert", "expert_success.json")
     if not expert.is_file():
         report = run_expert_demo(
@@ -141,7 +152,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(
             f"[0/9] scripted expert sanity check: success {report['overall_success_rate']:.2f} over every task"
         )
-    run_pipeline(run)
+    try:
+        run_pipeline(run)
+    finally:
+        if ledger is not None:
+            record_final(run, ledger, command)
     html = run.path("report", "report.html")
     if html.is_file():
         print(f"\nvlasteer demo: the report is {html} (markdown: {run.path('report', 'report.md')})")

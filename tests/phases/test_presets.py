@@ -199,10 +199,10 @@ def test_stage_seed_blocks_never_overlap_each_other_or_the_vla_training_seeds() 
     from vlasteer.vlas.builtin.train import TRAIN_SEED_SPACE
 
     stages = ("exp", "search", "rft", "calibrate", "evaluate", "fit_head")
-    firsts = sorted(stage_seed(s, 0) for s in stages)
+    firsts = sorted(stage_seed(s, 0, "evaluation") for s in stages)
     assert firsts[0] >= TRAIN_SEED_SPACE
     assert all(b - a >= 100_000 for a, b in itertools.pairwise(firsts))
-    assert min(stage_seed(s, 1) for s in stages) >= max(firsts) + 100_000
+    assert min(stage_seed(s, 1, "evaluation") for s in stages) >= max(firsts) + 100_000
 
 
 def _plain(cfg: PipelineConfig) -> dict:

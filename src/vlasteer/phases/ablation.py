@@ -135,7 +135,7 @@ def delta_rows(run: RunDir, searches: Sequence[dict]) -> list[dict]:
     """
     from vlasteer.phases.presets import parse_context
 
-    base_seed = stage_seed("search", run.config.seed)
+    base_seed = stage_seed("search", run.config.seed, run.config.seed_block)
     out = []
     for s in searches:
         condition, perturbation = parse_context(s["context"])
@@ -245,7 +245,7 @@ def evaluate_distilled(
     from vlasteer.rollouts.rollout import RolloutConfig
 
     c, e = run.config, run.config.evaluate
-    first = stage_seed("evaluate", c.seed)
+    first = stage_seed("evaluate", c.seed, c.seed_block)
     rollout = RolloutConfig(progress=False, rng_seed=c.seed)
     plan = []
     for name, (prefix, source) in sources(run, variants).items():

@@ -55,7 +55,7 @@ def paired_delta(
 
     c = run.config
     rft = str(require(run.checkpoint("rft"), "rft"))
-    first = stage_seed(stage, c.seed)
+    first = stage_seed(stage, c.seed, c.seed_block)
     rollout = RolloutConfig(progress=False, rng_seed=c.seed)
     jobs = []
     for cond, pert, task in combos:

@@ -117,7 +117,7 @@ def rollouts(run: RunDir) -> dict[tuple[str, str, str, str], list[Any]]:
     from vlasteer.rollouts.rollout import RolloutConfig
 
     c, e = run.config, run.config.evaluate
-    first = stage_seed("evaluate", c.seed)
+    first = stage_seed("evaluate", c.seed, c.seed_block)
     main, compose = _combos(run)
     skip = not_built(run)
     plan = [(m, combo, e.rollouts) for m in e.methods if m not in skip for combo in main]
@@ -530,7 +530,7 @@ def experiment_e5(run: RunDir) -> Experiment:
         best[name] = {(s["task"], s["context"]): s["best_sequence"] for s in summary["searches"]}
     seconds = {"search": round(time.perf_counter() - t0, 1)}
     t1 = time.perf_counter()
-    first = stage_seed("evaluate", c.seed) + 20_000
+    first = stage_seed("evaluate", c.seed, c.seed_block) + 20_000
     rollout = RolloutConfig(progress=False, rng_seed=c.seed)
     plan = []
     for task in tasks:
@@ -669,7 +669,7 @@ def experiment_e6(run: RunDir) -> Experiment:
 
     c, e = run.config, run.config.evaluate
     tasks = c.exp.tasks
-    first = stage_seed("evaluate", c.seed) + 40_000
+    first = stage_seed("evaluate", c.seed, c.seed_block) + 40_000
 
     def specs_for(rep: int) -> list[EpisodeSpec]:
         return [

@@ -35,7 +35,7 @@ def exp_jobs(run: RunDir) -> list:
     from vlasteer.rollouts.rollout import RolloutConfig
 
     c = run.config
-    first = stage_seed("exp", c.seed)
+    first = stage_seed("exp", c.seed, c.seed_block)
     rollout = RolloutConfig(progress=False, record_steps=True, rng_seed=c.seed)
     return [
         Job(

@@ -53,7 +53,7 @@ def round_jobs(run: RunDir, r: int, driver: Path) -> list:
     from vlasteer.rollouts.rollout import RolloutConfig
 
     c = run.config
-    first = stage_seed("exp", c.seed) + r * ROUND_SEEDS
+    first = stage_seed("exp", c.seed, c.seed_block) + r * ROUND_SEEDS
     digest = lfp_digest(driver)
     return [
         Job(

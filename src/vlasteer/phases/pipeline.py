@@ -4,6 +4,7 @@
     vlasteer pipeline --run runs/demo --preset demo       # what `vlasteer demo` runs
     vlasteer pipeline --run runs/paper --preset paper --executor ray
     vlasteer pipeline --run runs/quick --stop-after sft   # stop there; rerun without it to go on
+    vlasteer pipeline --run runs/final --preset demo --final  # a final run: sealed seeds, one ledger line
     vlasteer pipeline --run runs/libero --config libero-ood --vla-url ws://gpu:8000 --sft.model /ckpt/qwen3-vl \
         --narrate.endpoint http://gpu:8001/v1 --search.endpoint http://gpu:8002/v1 --executor ray
 
@@ -221,13 +222,60 @@ def run_pipeline(run: RunDir) -> dict[str, float]:
     return took
 
 
+def start_final(run: RunDir, argv: Sequence[str], command: Sequence[str], default_preset: str) -> None:
+    """A final run's RUN/final.json (its preset), written before any rollout (``vlasteer.ledger``)."""
+    from vlasteer import ledger
+
+    ledger.start_final(run.root, ledger.preset_of(argv, default_preset), command)
+
+
+def record_final(run: RunDir, ledger_path: Path, command: Sequence[str]) -> None:
+    """Append a final run's line to the sealed-run ledger once evaluate has finished (``vlasteer.ledger``)."""
+    from vlasteer import ledger
+
+    line = ledger.record_pipeline_run(ledger_path, run.root, command=command, seed=run.config.seed)
+    if line is not None:
+        state = "" if line["commit"] else " (no git commit: not a checkout)"
+        state += " with uncommitted changes" if line["dirty"] else ""
+        print(
+            f"ledger: this sealed run is line {len(ledger.read(ledger_path))} of {ledger_path}{state}; "
+            "commit it with the code",
+            file=sys.stderr,
+        )
+    elif not run.finished("evaluate"):
+        print(
+            "ledger: evaluate has not finished, so nothing sealed was measured yet; rerun with --final to "
+            "finish the run, which then writes its ledger line",
+            file=sys.stderr,
+        )
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    from vlasteer.ledger import final_flags
+    from vlasteer.ledger import resolve_ledger
+
+    argv = list(argv or [])
+    flags = final_flags(argv)
+    ledger = resolve_ledger(flags.ledger) if flags.final else None
     cfg = stage_config(
-        argv, "vlasteer pipeline", "Run every stage of the method, resumably.", require_run=False
+        flags.argv,
+        "vlasteer pipeline",
+        "Run every stage of the method, resumably. --final: a final run on the sealed seed block, recorded "
+        "in the sealed-run ledger (--ledger PATH; default the checkout's docs/results/sealed_runs.jsonl).",
+        require_run=False,
+        final=flags.final,
     )
+    fresh = not (cfg.run / "config.json").is_file()
     run = open_run(cfg)
+    command = ["vlasteer", "pipeline", *argv]
+    if ledger is not None:
+        start_final(run, flags.argv, command, "demo" if fresh else "snapshot")
     t0 = time.perf_counter()
-    took = run_pipeline(run)
+    try:
+        took = run_pipeline(run)
+    finally:
+        if ledger is not None:
+            record_final(run, ledger, command)
     ran = ", ".join(f"{k} {v:.0f}s" for k, v in took.items()) or "nothing left to do"
     print(f"pipeline: {run.root} in {time.perf_counter() - t0:.0f} s ({ran})", file=sys.stderr)
     return 0

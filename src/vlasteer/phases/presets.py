@@ -48,6 +48,10 @@ from vlasteer.phases.best_arm import BestArmConfig
 METHODS = ("vla", "vla_sft", "base", "sft", "rft", "cp", "nr")
 """Evaluated methods: π^VLA, π^VLA-SFT, π^Base (untuned LFP), π^SFT, π^RFT (ψ ≥ 0), π^CP (ψ ≥ q̂), π^NR."""
 
+SeedBlock = Literal["development", "evaluation", "sealed"]
+SEED_BLOCKS: tuple[str, ...] = typing.get_args(SeedBlock)
+"""The seed namespaces (``phases/rundir.py`` owns their offsets; docs/pipeline.md says what each is for)."""
+
 
 def _check_names(kind: str, names: tuple[str, ...], valid: tuple[str, ...], env: str) -> None:
     """Every one of ``names`` is one of ``valid`` (the benchmark's), else a did-you-mean error naming ``env``."""
@@ -344,6 +348,9 @@ class PipelineConfig:
     """The run directory every stage reads from and writes to."""
     seed: int = 0
     """Offsets every episode seed and the VLA noise (a second seed is an independent replicate)."""
+    seed_block: SeedBlock = "evaluation"
+    """Seed namespace of every stage: development (choosing designs and hyperparameters), evaluation (the
+    default, today's seeds) or sealed (final runs only: ``--final`` on demo/pipeline, recorded in the ledger)."""
     batch_size: int = 32
     """Environment slots stepped together (B)."""
     executor: Literal["inprocess", "process", "ray"] = "inprocess"
@@ -397,6 +404,7 @@ class PipelineConfig:
 
     def __post_init__(self) -> None:
         _positive(self, "batch_size", "workers", "vla_connections")
+        check_name("seed block", self.seed_block, SEED_BLOCKS)
         if self.stop_after:
             check_name("stop_after stage", self.stop_after, STAGES)
         check_name("env", self.env, BENCHMARKS)

@@ -54,7 +54,7 @@ def collect(run: RunDir, prefix: str = "rft") -> dict:
     c = run.config
     results = json.loads(require(run.path("search", "results.json"), "search").read_text())
     want, size = c.rft.rollouts, c.rft.round_size
-    first = stage_seed("rft", c.seed)
+    first = stage_seed("rft", c.seed, c.seed_block)
     rollout = RolloutConfig(progress=False, record_steps=True, rng_seed=c.seed)
     state = {(e["task"], e["context"]): {"seq": e["best_sequence"], "jobs": []} for e in results["searches"]}
     for r in range(c.rft.max_rounds):

@@ -36,18 +36,35 @@ from vlasteer.config import parse
 from vlasteer.config import to_jsonable
 from vlasteer.config import write_json
 from vlasteer.errors import ConfigError
+from vlasteer.errors import check_name
 from vlasteer.phases.presets import PRESETS
+from vlasteer.phases.presets import SEED_BLOCKS
 from vlasteer.phases.presets import PipelineConfig
 from vlasteer.phases.presets import load_snapshot
 
 CONFIG = "config.json"
 STAGES_FILE = "stages.json"
 
-# Episode seeds of each stage live in their own block above the VLA's training seeds, so no stage ever
+# Episode seeds of each stage live in their own slot above the VLA's training seeds, so no stage ever
 # rolls out an initial state that another stage (or the VLA's demonstrations) used.
-SEED_BLOCK = {"exp": 0, "search": 1, "rft": 2, "calibrate": 3, "evaluate": 4, "fit_head": 5}
+STAGE_SLOT = {"exp": 0, "search": 1, "rft": 2, "calibrate": 3, "evaluate": 4, "fit_head": 5}
+STAGE_SLOT_SIZE = 100_000
+"""Seeds of one stage for one run seed: [stage_seed, stage_seed + STAGE_SLOT_SIZE)."""
+RUN_SEED_SPAN = 1_000_000
+"""Every stage's seeds of one run seed lie in one span of this size (six slots used, four spare)."""
 BASE_OFFSET = 50_000
 """Base (task-instruction) rollouts of a Δ̂ estimate use seeds this far above the steered ones: independent."""
+
+# The seed blocks (docs/pipeline.md, "Seed blocks and the sealed-run ledger"). Block b owns the seeds
+# [BLOCK_OFFSET[b], BLOCK_OFFSET[b] + BLOCK_SPAN): a whole copy of the seed line a run or a bench uses.
+# The evaluation block is offset 0, so its seeds are the ones every run used before blocks had names; its
+# span also holds the VLA's training seeds [0, TRAIN_SEED_SPACE). The other two are far above it, and
+# MAX_RUN_SEED keeps every stage's seeds of every run seed inside its block's span, so no two blocks ever
+# share a seed. Every seed stays below 2**31 (anything that seeds an int32 RNG takes it).
+BLOCK_SPAN = 500_000_000
+BLOCK_OFFSET = {"evaluation": 0, "development": BLOCK_SPAN, "sealed": 2 * BLOCK_SPAN}
+MAX_RUN_SEED = 400
+"""Run seeds are 0 .. MAX_RUN_SEED - 1: the last one's stage seeds end at 403e6 < BLOCK_SPAN."""
 
 
 def lfp_digest(path: Path) -> str:
@@ -57,11 +74,39 @@ def lfp_digest(path: Path) -> str:
     return hashlib.sha1(data).hexdigest()[:10]
 
 
-def stage_seed(stage: str, seed: int) -> int:
-    """First episode seed of ``stage`` for the run seed ``seed``."""
+def check_run_seed(seed: int) -> int:
+    """``seed`` if it is a run seed the seed blocks can hold (0 .. MAX_RUN_SEED - 1), else a ConfigError."""
+    if not 0 <= seed < MAX_RUN_SEED:
+        raise ConfigError(
+            f"seed must be in 0 .. {MAX_RUN_SEED - 1}, got {seed}: larger run seeds would reach into the "
+            "next seed block (docs/pipeline.md, 'Seed blocks'); pick a smaller --seed"
+        )
+    return seed
+
+
+def block_seed(seed: int, block: str) -> int:
+    """The seed ``seed`` of the evaluation block moved into ``block`` (evaluation: ``seed`` itself).
+
+    For benches with a fixed seed of their own (bench/viewpoint_headroom.py): the same layout in each block.
+    """
+    check_name("seed block", block, SEED_BLOCKS)
+    if not 0 <= seed < BLOCK_SPAN:
+        raise ConfigError(f"seed {seed} is outside a seed block's span [0, {BLOCK_SPAN})")
+    return BLOCK_OFFSET[block] + seed
+
+
+def stage_seed(stage: str, seed: int, block: str) -> int:
+    """First episode seed of ``stage`` for the run seed ``seed`` in the seed block ``block``.
+
+    Evaluation gives ``TRAIN_SEED_SPACE + 1e6 * (1 + seed) + 1e5 * STAGE_SLOT[stage]``, the seeds every
+    run used before seed blocks were named; the other blocks shift that by their ``BLOCK_OFFSET``.
+    """
     from vlasteer.vlas.builtin.train import TRAIN_SEED_SPACE
 
-    return TRAIN_SEED_SPACE + 1_000_000 * (1 + seed) + 100_000 * SEED_BLOCK[stage]
+    check_run_seed(seed)
+    return block_seed(
+        TRAIN_SEED_SPACE + RUN_SEED_SPAN * (1 + seed) + STAGE_SLOT_SIZE * STAGE_SLOT[stage], block
+    )
 
 
 @dataclass
@@ -233,10 +278,21 @@ def _config_alias(argv: list[str]) -> list[str]:
 
 
 def stage_config(
-    argv: Sequence[str] | None, prog: str, description: str, *, require_run: bool = True
+    argv: Sequence[str] | None,
+    prog: str,
+    description: str,
+    *,
+    require_run: bool = True,
+    final: bool = False,
 ) -> PipelineConfig:
-    """Parse a stage command's flags, starting from RUN/config.json when the run has one, else a preset."""
+    """Parse a stage command's flags, starting from RUN/config.json when the run has one, else a preset.
+
+    ``final`` (``--final`` on demo and pipeline) selects the sealed seed block; nothing else may, so a
+    sealed run or ``--seed-block sealed`` without it is a ``ConfigError``.
+    """
     argv = _config_alias(list(argv or []))
+    if final:
+        argv += ["--seed-block", "sealed"]
     run = _run_from_argv(argv)
     presets: dict[str, PipelineConfig] = dict(PRESETS)
     default = "demo"
@@ -245,9 +301,16 @@ def stage_config(
         default = "snapshot"
     if require_run and run is None and not any(a in ("-h", "--help") for a in argv):
         raise ConfigError(f"{prog} needs --run DIR (the run directory to read from and write to)")
-    return parse(
+    cfg = parse(
         PipelineConfig, argv, prog=prog, description=description, presets=presets, default_preset=default
     )
+    if cfg.seed_block == "sealed" and not final:
+        raise ConfigError(
+            f"{cfg.run} would run on the sealed seed block, which only final runs use: start or resume it with "
+            "`vlasteer pipeline --run DIR --final` (or `vlasteer demo --final`), which records it in the "
+            "sealed-run ledger. To iterate, use --seed-block development."
+        )
+    return cfg
 
 
 def open_run(cfg: PipelineConfig) -> RunDir:
@@ -257,11 +320,12 @@ def open_run(cfg: PipelineConfig) -> RunDir:
     anything is written.
     """
     cfg.check_inputs()
+    check_run_seed(cfg.seed)
     run = RunDir(cfg)
-    run.root.mkdir(parents=True, exist_ok=True)
     old = run.path(CONFIG)
     if old.is_file():
         before = json.loads(old.read_text())
+        check_same_block(run.root, before.get("seed_block", "evaluation"), cfg.seed_block)
         after = to_jsonable(cfg)
         changed = sorted(
             k for k in after if before.get(k) != after.get(k) and k not in ("stop_after", "progress")
@@ -272,8 +336,20 @@ def open_run(cfg: PipelineConfig) -> RunDir:
                 "finished are not redone (delete their entry from stages.json to redo one).",
                 file=sys.stderr,
             )
+    run.root.mkdir(parents=True, exist_ok=True)
     run.write_snapshot()
     return run
+
+
+def check_same_block(root: Path, started: str, asked: str) -> None:
+    """A run directory keeps the seed block it was started on (snapshots without one used evaluation's seeds)."""
+    if started == asked:
+        return
+    resume = "--final" if started == "sealed" else f"--seed-block {started} (or no --final)"
+    raise ConfigError(
+        f"{root} was started on the {started!r} seed block, and this invocation asks for {asked!r}: a run never "
+        f"mixes seed blocks. Use a new --run DIR for the {asked!r} block, or resume this one with {resume}."
+    )
 
 
 def require(path: Path, stage: str) -> Path:

@@ -190,7 +190,7 @@ def rollouts(run: RunDir) -> dict[tuple[str, int, str, str], list[Any]]:
 
     c, e = run.config, run.config.evaluate
     check_sizes(run)
-    first = stage_seed("evaluate", c.seed) + SEED_OFFSET
+    first = stage_seed("evaluate", c.seed, c.seed_block) + SEED_OFFSET
     rollout = RolloutConfig(progress=False, rng_seed=c.seed)
     models = {}
     for s in e.scaling_sizes:

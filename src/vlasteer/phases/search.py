@@ -94,7 +94,7 @@ def seed_sequences(run: RunDir, pairs: list[tuple[str, str]]) -> dict[tuple[str,
 
     c = run.config
     sft = str(require(run.checkpoint("sft"), "sft"))
-    first = stage_seed("search", c.seed) + SEED_ROLLOUT_OFFSET
+    first = stage_seed("search", c.seed, c.seed_block) + SEED_ROLLOUT_OFFSET
     jobs = []
     for task, context in pairs:
         condition, perturbation = parse_context(context)
@@ -175,7 +175,7 @@ def _pull_job(
     from vlasteer.rollouts.rollout import RolloutConfig
 
     condition, perturbation = parse_context(context)
-    base_seed = stage_seed("search", run.config.seed)
+    base_seed = stage_seed("search", run.config.seed, run.config.seed_block)
     offset = BASE_OFFSET if arm == BASE else 0
     source = TaskInstruction if arm == BASE else partial(OpenLoopSequence, tuple(seqs[arm]))
     return Job(
@@ -264,7 +264,7 @@ def run_search(run: RunDir) -> dict[str, Any]:
     bar.close()
     summary = {"method": c.search.arm.method, "mode": c.search.mode, "searches": []}
     delta_rows = []
-    base_seed = stage_seed("search", c.seed)
+    base_seed = stage_seed("search", c.seed, c.seed_block)
     for (task, context), s in searches.items():
         best = s.best
         est = {e.arm: e for e in s.estimates()}
