@@ -1,6 +1,7 @@
 """The run directory: where every stage reads its inputs and writes its outputs.
 
-    RUN/config.json            the PipelineConfig snapshot (stage commands start from it)
+    RUN/config.json            the PipelineConfig snapshot (stage commands start from it; its seed_block is fixed)
+    RUN/final.json             a final run's preset and first command (vlasteer.ledger)
     RUN/stages.json            which stages finished, when, how long they took, what they wrote
     RUN/store/                 the episode store (vlasteer.rollouts.store): every rollout of every stage
     RUN/datasets/D_nar.npz     narrated dataset (language_policy.dataset_path)
