@@ -326,7 +326,10 @@ def open_run(cfg: PipelineConfig) -> RunDir:
     old = run.path(CONFIG)
     if old.is_file():
         before = json.loads(old.read_text())
-        check_same_block(run.root, before.get("seed_block", "evaluation"), cfg.seed_block)
+        before.setdefault(
+            "seed_block", "evaluation"
+        )  # snapshots from before seed blocks used evaluation's seeds
+        check_same_block(run.root, before["seed_block"], cfg.seed_block)
         after = to_jsonable(cfg)
         changed = sorted(
             k for k in after if before.get(k) != after.get(k) and k not in ("stop_after", "progress")
@@ -346,10 +349,15 @@ def check_same_block(root: Path, started: str, asked: str) -> None:
     """A run directory keeps the seed block it was started on (snapshots without one used evaluation's seeds)."""
     if started == asked:
         return
-    resume = "--final" if started == "sealed" else f"--seed-block {started} (or no --final)"
+    if started == "sealed":
+        resume = "with --final"
+    elif asked == "sealed":
+        resume = "without --final"
+    else:
+        resume = f"with --seed-block {started}"
     raise ConfigError(
         f"{root} was started on the {started!r} seed block, and this invocation asks for {asked!r}: a run never "
-        f"mixes seed blocks. Use a new --run DIR for the {asked!r} block, or resume this one with {resume}."
+        f"mixes seed blocks. Use a new --run DIR for the {asked!r} block, or resume this one {resume}."
     )
 
 
