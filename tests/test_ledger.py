@@ -46,28 +46,34 @@ def repo(tmp_path: Path) -> Path:
     return root
 
 
-def _fake_pipeline(seen: list):
-    """A stand-in for run_pipeline: what a finished evaluate leaves (metrics and stages.json), no rollouts."""
+def _fake_stages(seen: list, ledger_path: Path):
+    """Stand-ins for the nine stages: no rollouts; evaluate leaves what a finished one does (RUN/metrics/)."""
+    from vlasteer.phases.presets import STAGES
 
-    def run_pipeline(run):
-        seen.append(run.config.seed_block)
-        Experiment(
-            "E1", "success", tables=(Table("t", ("method", "rate"), (("rft", Cell(0.25, 0.1, 20)),)),)
-        ).save(run.root)
-        run.mark_finished("evaluate", 1.0)
-        return {}
+    def stage(name):
+        def run_stage(run):
+            if name == "evaluate":
+                seen.append(run.config.seed_block)
+                rate = 0.25 if seen.count("sealed") == 1 else 0.3  # a redone evaluate measures anew
+                table = Table("t", ("method", "rate"), (("rft", Cell(rate, 0.1, 20)),))
+                Experiment("E1", "success", tables=(table,)).save(run.root)
+            if name == "report":  # the run's own report already counts its line
+                seen.append(len(ledger.read(ledger_path)))
+            run.mark_finished(name, 0.0)
 
-    return run_pipeline
+        return run_stage
+
+    return lambda: {name: stage(name) for name in STAGES}
 
 
 @pytest.mark.parametrize("command", ["pipeline", "demo"])
 def test_final_runs_on_sealed_and_writes_exactly_one_line(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, command: str
 ) -> None:
-    seen: list[str] = []
-    monkeypatch.setattr("vlasteer.phases.pipeline.run_pipeline", _fake_pipeline(seen))
+    seen: list = []
     run = tmp_path / "final"
     path = tmp_path / "sealed_runs.jsonl"
+    monkeypatch.setattr("vlasteer.phases.pipeline._stage_functions", _fake_stages(seen, path))
     argv = ["--run", str(run), "--preset", "quick", "--final", "--ledger", str(path)]
     if command == "demo":
         (run / "expert").mkdir(parents=True)  # skip the scripted expert's sanity check
@@ -77,7 +83,7 @@ def test_final_runs_on_sealed_and_writes_exactly_one_line(
         from vlasteer.phases.pipeline import main
     before = datetime.datetime.now(datetime.UTC).replace(microsecond=0)
     assert main(argv) == 0
-    assert seen == ["sealed"]
+    assert seen == ["sealed", 1]
     lines = path.read_text().splitlines()
     assert len(lines) == 1
     line = json.loads(lines[0])
@@ -102,16 +108,30 @@ def test_final_runs_on_sealed_and_writes_exactly_one_line(
     # resumed with nothing left to do: the same results are not recorded twice
     assert main(argv) == 0
     assert len(path.read_text().splitlines()) == 1
+    # evaluate redone (its stages.json entry deleted) shows new sealed results: a second line
+    stages = json.loads((run / "stages.json").read_text())
+    for name in ("evaluate", "report"):
+        del stages[name]
+    (run / "stages.json").write_text(json.dumps(stages))
+    assert main(argv) == 0
+    assert len(path.read_text().splitlines()) == 2
+    assert (
+        json.loads(path.read_text().splitlines()[1])["results"]["E1"]["content"]["tables"][0]["rows"][0][1][
+            "mean"
+        ]
+        == 0.3
+    )
 
 
 def test_a_final_run_that_stops_before_evaluate_writes_no_line_yet(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setattr("vlasteer.phases.pipeline.run_pipeline", lambda run: {})
+    path = tmp_path / "l.jsonl"
+    monkeypatch.setattr("vlasteer.phases.pipeline._stage_functions", _fake_stages([], path))
     from vlasteer.phases.pipeline import main
 
-    path = tmp_path / "l.jsonl"
-    main(["--run", str(tmp_path / "r"), "--preset", "quick", "--final", "--ledger", str(path)])
+    argv = ["--run", str(tmp_path / "r"), "--preset", "quick", "--final", "--ledger", str(path)]
+    main([*argv, "--stop-after", "calibrate"])
     assert not path.exists()
     assert json.loads((tmp_path / "r" / "final.json").read_text())["preset"] == "quick"
 

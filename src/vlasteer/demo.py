@@ -123,7 +123,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _expert_main(argv)
     from vlasteer.ledger import final_flags
     from vlasteer.ledger import resolve_ledger
-    from vlasteer.phases.pipeline import record_final
     from vlasteer.phases.pipeline import run_pipeline
     from vlasteer.phases.pipeline import start_final
     from vlasteer.phases.rundir import open_run
@@ -152,11 +151,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(
             f"[0/9] scripted expert sanity check: success {report['overall_success_rate']:.2f} over every task"
         )
-    try:
-        run_pipeline(run)
-    finally:
-        if ledger is not None:
-            record_final(run, ledger, command)
+    run_pipeline(run, ledger, command)
     html = run.path("report", "report.html")
     if html.is_file():
         print(f"\nvlasteer demo: the report is {html} (markdown: {run.path('report', 'report.md')})")

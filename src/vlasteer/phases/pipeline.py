@@ -193,8 +193,12 @@ def _stage_functions():
     }
 
 
-def run_pipeline(run: RunDir) -> dict[str, float]:
-    """Run every unfinished stage in order (up to ``stop_after``); returns seconds per stage run now."""
+def run_pipeline(run: RunDir, ledger: Path | None = None, command: Sequence[str] = ()) -> dict[str, float]:
+    """Run every unfinished stage in order (up to ``stop_after``); returns seconds per stage run now.
+
+    ``ledger``: a final run's sealed-run ledger; its line (``command``) is appended right after evaluate,
+    so the run's own report counts it among the lineage's sealed runs.
+    """
     import torch
 
     torch.set_num_threads(1)  # the shipped checkpoints and timings assume one thread per process
@@ -213,12 +217,20 @@ def run_pipeline(run: RunDir) -> dict[str, float]:
             t0 = time.perf_counter()
             functions[stage](run)
             took[stage] = time.perf_counter() - t0
+        if stage == "evaluate" and ledger is not None:
+            record_final(run, ledger, command)
         if stage == run.config.stop_after:
             print(
                 f"pipeline: stopped after {stage} (--stop-after); rerun without it to continue",
                 file=sys.stderr,
             )
             break
+    if ledger is not None and not run.finished("evaluate"):
+        print(
+            "ledger: evaluate has not finished, so nothing sealed was measured yet; rerun with --final to "
+            "finish the run, which then writes its ledger line",
+            file=sys.stderr,
+        )
     return took
 
 
@@ -230,7 +242,7 @@ def start_final(run: RunDir, argv: Sequence[str], command: Sequence[str], defaul
 
 
 def record_final(run: RunDir, ledger_path: Path, command: Sequence[str]) -> None:
-    """Append a final run's line to the sealed-run ledger once evaluate has finished (``vlasteer.ledger``)."""
+    """Append a final run's line to the sealed-run ledger (evaluate has finished; ``vlasteer.ledger``)."""
     from vlasteer import ledger
 
     line = ledger.record_pipeline_run(ledger_path, run.root, command=command, seed=run.config.seed)
@@ -240,12 +252,6 @@ def record_final(run: RunDir, ledger_path: Path, command: Sequence[str]) -> None
         print(
             f"ledger: this sealed run is line {len(ledger.read(ledger_path))} of {ledger_path}{state}; "
             "commit it with the code",
-            file=sys.stderr,
-        )
-    elif not run.finished("evaluate"):
-        print(
-            "ledger: evaluate has not finished, so nothing sealed was measured yet; rerun with --final to "
-            "finish the run, which then writes its ledger line",
             file=sys.stderr,
         )
 
@@ -271,11 +277,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if ledger is not None:
         start_final(run, flags.argv, command, "demo" if fresh else "snapshot")
     t0 = time.perf_counter()
-    try:
-        took = run_pipeline(run)
-    finally:
-        if ledger is not None:
-            record_final(run, ledger, command)
+    took = run_pipeline(run, ledger, command)
     ran = ", ".join(f"{k} {v:.0f}s" for k, v in took.items()) or "nothing left to do"
     print(f"pipeline: {run.root} in {time.perf_counter() - t0:.0f} s ({ran})", file=sys.stderr)
     return 0

@@ -326,9 +326,8 @@ def open_run(cfg: PipelineConfig) -> RunDir:
     old = run.path(CONFIG)
     if old.is_file():
         before = json.loads(old.read_text())
-        before.setdefault(
-            "seed_block", "evaluation"
-        )  # snapshots from before seed blocks used evaluation's seeds
+        # snapshots from before seed blocks were named used the evaluation block's seeds
+        before.setdefault("seed_block", "evaluation")
         check_same_block(run.root, before["seed_block"], cfg.seed_block)
         after = to_jsonable(cfg)
         changed = sorted(
