@@ -138,7 +138,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not any(a.startswith("--preset") for a in argv):
         argv = ["--preset", preset, *argv]
     cfg = stage_config(argv, "vlasteer demo", __doc__.split("\n\n")[0], require_run=False, final=flags.final)
-    run = open_run(cfg)
+    run = open_run(cfg, final=flags.final)
     if ledger is not None:
         start_final(run, argv, command, preset)
     expert = run.path("expert", "expert_success.json")

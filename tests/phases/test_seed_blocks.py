@@ -133,7 +133,9 @@ def test_only_final_selects_the_sealed_block(tmp_path: Path) -> None:
         stage_config(["--run", run, "--preset", "quick", "--seed-block", "sealed"], "t", "t")
     cfg = stage_config(["--run", run, "--preset", "quick"], "t", "t", final=True)
     assert cfg.seed_block == "sealed"
-    open_run(cfg)
+    with pytest.raises(ConfigError, match="only final runs"):
+        open_run(cfg)  # the Python API too: only a final run opens a sealed run directory
+    open_run(cfg, final=True)
     # a stage command on a sealed run would look at sealed results without a ledger line
     with pytest.raises(ConfigError, match="--final"):
         stage_config(["--run", run], "vlasteer evaluate", "t")

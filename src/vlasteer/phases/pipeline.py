@@ -272,7 +272,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         final=flags.final,
     )
     fresh = not (cfg.run / "config.json").is_file()
-    run = open_run(cfg)
+    run = open_run(cfg, final=flags.final)
     command = ["vlasteer", "pipeline", *argv]
     if ledger is not None:
         start_final(run, flags.argv, command, "demo" if fresh else "snapshot")

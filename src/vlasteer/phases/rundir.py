@@ -305,23 +305,29 @@ def stage_config(
     cfg = parse(
         PipelineConfig, argv, prog=prog, description=description, presets=presets, default_preset=default
     )
+    check_final(cfg, final)
+    return cfg
+
+
+def check_final(cfg: PipelineConfig, final: bool) -> None:
+    """Only a final run (``final``: ``--final`` on demo and pipeline, which keep the ledger) uses the sealed block."""
     if cfg.seed_block == "sealed" and not final:
         raise ConfigError(
             f"{cfg.run} would run on the sealed seed block, which only final runs use: start or resume it with "
             "`vlasteer pipeline --run DIR --final` (or `vlasteer demo --final`), which records it in the "
             "sealed-run ledger. To iterate, use --seed-block development."
         )
-    return cfg
 
 
-def open_run(cfg: PipelineConfig) -> RunDir:
+def open_run(cfg: PipelineConfig, *, final: bool = False) -> RunDir:
     """The run directory of ``cfg``, with its config snapshot written (or refreshed).
 
     Raises ``ConfigError`` listing every missing input flag (``PipelineConfig.check_inputs``) before
-    anything is written.
+    anything is written, and when the run's seed block is not the snapshot's, or is sealed without ``final``.
     """
     cfg.check_inputs()
     check_run_seed(cfg.seed)
+    check_final(cfg, final)
     run = RunDir(cfg)
     old = run.path(CONFIG)
     if old.is_file():
