@@ -16,6 +16,7 @@ every benchmark has.
 
 from __future__ import annotations
 
+import typing
 from dataclasses import dataclass
 from dataclasses import field
 from dataclasses import replace
@@ -40,6 +41,11 @@ from vlasteer.phases.schema_evaluate import EvaluateConfig
 
 STAGES = ("exp", "narrate", "sft", "search", "rft", "fit_head", "calibrate", "evaluate", "report")
 """Stage names in pipeline order (``fit_head`` is the ``fit-head`` command)."""
+
+
+SeedBlock = Literal["development", "evaluation", "sealed"]
+SEED_BLOCKS: tuple[str, ...] = typing.get_args(SeedBlock)
+"""The seed namespaces (``phases/rundir.py`` owns their offsets; docs/pipeline.md says what each is for)."""
 
 
 def _check_names(kind: str, names: tuple[str, ...], valid: tuple[str, ...], env: str) -> None:
@@ -250,6 +256,9 @@ class PipelineConfig:
     """The run directory every stage reads from and writes to."""
     seed: int = 0
     """Offsets every episode seed and the VLA noise (a second seed is an independent replicate)."""
+    seed_block: SeedBlock = "evaluation"
+    """Seed namespace of every stage: development (choosing designs and hyperparameters), evaluation (the
+    default, today's seeds) or sealed (final runs only: ``--final`` on demo/pipeline, recorded in the ledger)."""
     batch_size: int = 32
     """Environment slots stepped together (B)."""
     executor: Literal["inprocess", "process", "ray"] = "inprocess"
@@ -302,6 +311,7 @@ class PipelineConfig:
     """env=libero only: episode length, renders and work folder of the LIBERO simulators."""
 
     def __post_init__(self) -> None:
+        check_name("seed block", self.seed_block, SEED_BLOCKS)
         _positive(self, "batch_size", "workers", "vla_connections")
         if self.stop_after:
             check_name("stop_after stage", self.stop_after, STAGES)
