@@ -1,4 +1,4 @@
-"""E5 distilled (``phases/ablation.py``): a variant's π^RFT, head and q̂ in their own folder, on tiny sizes.
+"""E5 distilled (``phases/experiments/e5_distilled.py``): a variant's π^RFT, head and q̂ in their own folder, on tiny sizes.
 
 The run here is hand-made: an untrained built-in LFP stands in for π^SFT and the static variant's search
 result names the nominal instruction as ℓ* in the VLA's own scene (so some of its RFT rollouts succeed).
@@ -19,7 +19,7 @@ import pytest
 from vlasteer.calibration import Threshold
 from vlasteer.environment import EpisodeSpec
 from vlasteer.errors import ConfigError
-from vlasteer.phases import ablation
+from vlasteer.phases.experiments import e5_distilled as ablation
 from vlasteer.phases.presets import PRESETS
 from vlasteer.phases.presets import EvaluateConfig
 from vlasteer.phases.rundir import RunDir

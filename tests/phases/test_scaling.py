@@ -1,4 +1,4 @@
-"""E3's data subsets and training lengths (``phases/scaling.py``) on a hand-made D_RFT.
+"""E3's data subsets and training lengths (``phases/experiments/e3_scaling.py``) on a hand-made D_RFT.
 
 The end-to-end E3 (training, closed-loop evaluation, the report) runs in test_pipeline_quick.py.
 """
@@ -14,7 +14,7 @@ import pytest
 from vlasteer.config import write_json
 from vlasteer.errors import ConfigError
 from vlasteer.language_policy import LanguageDataset
-from vlasteer.phases import scaling
+from vlasteer.phases.experiments import e3_scaling as scaling
 from vlasteer.phases.presets import PRESETS
 from vlasteer.phases.presets import EvaluateConfig
 from vlasteer.phases.rundir import RunDir

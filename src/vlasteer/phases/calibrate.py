@@ -19,82 +19,17 @@ import sys
 import time
 import warnings
 from collections.abc import Sequence
-from functools import partial
 
 import numpy as np
 
 from vlasteer.config import write_json
 from vlasteer.environment import EpisodeSpec
-from vlasteer.phases.fit_head import psi
-from vlasteer.phases.rundir import BASE_OFFSET
+from vlasteer.phases.improvement import paired_delta
+from vlasteer.phases.improvement import psi
 from vlasteer.phases.rundir import RunDir
 from vlasteer.phases.rundir import header
 from vlasteer.phases.rundir import open_run
-from vlasteer.phases.rundir import require
 from vlasteer.phases.rundir import stage_config
-from vlasteer.phases.rundir import stage_seed
-
-
-def paired_delta(
-    run: RunDir,
-    stage: str,
-    combos: Sequence[tuple[str, str, str]],
-    n: int,
-    prefix: str,
-    steered_prefix: str | None = None,
-) -> list[dict]:
-    """Per (condition, perturbation, task): n π^RFT closed-loop rollouts against n independent base rollouts.
-
-    Store jobs are named ``prefix/...``; ``steered_prefix`` (default ``prefix``) names the steered arm's
-    alone, so a run with another π^RFT (E5's distilled variants) shares the base rollouts but not these.
-    """
-    from vlasteer.phases.factories import closed_loop
-    from vlasteer.rollouts.executor import Job
-    from vlasteer.rollouts.language_sources import TaskInstruction
-    from vlasteer.rollouts.rollout import RolloutConfig
-
-    c = run.config
-    rft = str(require(run.checkpoint("rft"), "rft"))
-    first = stage_seed(stage, c.seed)
-    rollout = RolloutConfig(progress=False, rng_seed=c.seed)
-    jobs = []
-    for cond, pert, task in combos:
-        for arm, source, offset, job_prefix in (
-            ("steered", partial(closed_loop, rft, c.device), 0, steered_prefix or prefix),
-            ("base", TaskInstruction, BASE_OFFSET, prefix),
-        ):
-            jobs.append(
-                Job(
-                    name=f"{job_prefix}/{cond}/{pert}/{task}/{arm}",
-                    env=run.env_factory(),
-                    vla=run.vla_factory(),
-                    source=source,
-                    specs=tuple(EpisodeSpec(task, cond, first + offset + i, pert) for i in range(n)),
-                    rollout=rollout,
-                    meta={"stage": stage, "arm": arm},
-                )
-            )
-    results = run.run_jobs(jobs)
-    out = []
-    for k, (cond, pert, task) in enumerate(combos):
-        steered = [r for r in results[2 * k] if r.ok]
-        base = [r for r in results[2 * k + 1] if r.ok]
-        p_s = float(np.mean([r.success for r in steered])) if steered else float("nan")
-        p_b = float(np.mean([r.success for r in base])) if base else float("nan")
-        out.append(
-            {
-                "condition": cond,
-                "perturbation": pert,
-                "task": task,
-                "steered_success": p_s,
-                "base_success": p_b,
-                "delta_hat": p_s - p_b,
-                "n": len(steered),
-                "n_base": len(base),
-                "seeds": [int(r.spec.seed) for r in steered],
-            }
-        )
-    return out
 
 
 def run_calibrate(run: RunDir, steered_prefix: str = "calibrate") -> dict:

@@ -28,35 +28,13 @@ import numpy as np
 from vlasteer.config import write_json
 from vlasteer.environment import EpisodeSpec
 from vlasteer.errors import VlasteerError
+from vlasteer.phases.improvement import paired_delta
+from vlasteer.phases.improvement import rft_features
 from vlasteer.phases.rundir import RunDir
 from vlasteer.phases.rundir import header
 from vlasteer.phases.rundir import open_run
 from vlasteer.phases.rundir import require
 from vlasteer.phases.rundir import stage_config
-
-
-def instruction(run: RunDir, spec: EpisodeSpec) -> str:
-    """The (perturbed) instruction of ``spec`` in the run's benchmark."""
-    return run.instruction(spec.task, spec.perturbation)
-
-
-def rft_features(run: RunDir, specs: Sequence[EpisodeSpec]) -> np.ndarray:
-    """(N, d) π^RFT features of o_0 for each spec, told the spec's (perturbed) instruction as the task."""
-    from vlasteer.phases.factories import initial_observations
-    from vlasteer.phases.factories import lfp
-
-    policy = lfp(str(require(run.checkpoint("rft"), "rft")), run.config.device)
-    obs = initial_observations(run.env_factory(), specs)
-    return np.asarray(policy.features(obs, [instruction(run, s) for s in specs]), dtype=np.float32)
-
-
-def psi(run: RunDir, specs: Sequence[EpisodeSpec]) -> np.ndarray:
-    """(N,) ψ(o_0, task) of each spec with the fitted head."""
-    from vlasteer.phases.factories import head
-
-    if not specs:
-        return np.zeros(0)
-    return head(str(require(run.head_path, "fit-head"))).predict(rft_features(run, specs))
 
 
 def specs_of(rows: Sequence[dict]) -> list[EpisodeSpec]:
@@ -65,7 +43,6 @@ def specs_of(rows: Sequence[dict]) -> list[EpisodeSpec]:
 
 def rft_delta_rows(run: RunDir, rows: Sequence[dict]) -> list[dict]:
     """D_Δ relabelled: per (task, context) of ``rows``, π^RFT's closed-loop Δ̂ against the task instruction."""
-    from vlasteer.phases.calibrate import paired_delta
     from vlasteer.phases.rundir import lfp_digest
 
     n = run.config.head_labels.rollouts

@@ -24,23 +24,13 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+from vlasteer.phases.base_policy import ensure_base
 from vlasteer.phases.presets import STAGES
 from vlasteer.phases.rundir import RunDir
 from vlasteer.phases.rundir import header
 from vlasteer.phases.rundir import open_run
 from vlasteer.phases.rundir import require
 from vlasteer.phases.rundir import stage_config
-
-
-def ensure_base(run: RunDir):
-    """π^Base, the LFP backend before any fine-tuning (the paper's zero-shot baseline), saved once."""
-    from vlasteer.sft import new_policy
-
-    c = run.config
-    base = run.checkpoint("base")
-    if not (base / "lfp.json").is_file():
-        new_policy(c.sft.backend, model=c.sft.model, device=c.device, seed=c.sft.train.seed).save(base)
-    return base
 
 
 def run_sft(run: RunDir) -> dict:

@@ -37,14 +37,16 @@ import numpy as np
 
 from vlasteer.environment import EpisodeSpec
 from vlasteer.errors import ConfigError
+from vlasteer.methods import label
+from vlasteer.phases.experiments.common import cell
 from vlasteer.phases.rundir import RunDir
 from vlasteer.phases.rundir import require
 from vlasteer.phases.rundir import stage_seed
 from vlasteer.results import Cell
+from vlasteer.results import Episodes
 from vlasteer.results import Experiment
 from vlasteer.results import Table
 
-METHODS = {"rft": "RFT", "vla_sft": "VLA-SFT"}
 SEED_OFFSET = 30_000
 """E3's episode seeds start this far into the evaluate block (E1 uses the start, E5 +20 000)."""
 
@@ -222,18 +224,13 @@ def _dict(cell: Cell) -> dict[str, Any]:
     return {"mean": cell.mean, "se": cell.se, "n": cell.n}
 
 
-def _cell(results) -> Cell:
-    ok = [r for r in results if r.ok]
-    return Cell.success_rate(sum(r.success for r in ok), len(ok))
-
-
 def experiment_e3(run: RunDir) -> Experiment:
     c, e = run.config, run.config.evaluate
     res = rollouts(run)
     sizes, names, ms = e.scaling_sizes, list(settings(run)), methods(run)
 
     def pooled(method: str, s: int, setting: str | None) -> Cell:
-        return _cell(
+        return cell(
             [
                 r
                 for (m, k, n, _), rs in res.items()
@@ -243,12 +240,12 @@ def experiment_e3(run: RunDir) -> Experiment:
         )
 
     series = {
-        METHODS[m]: {n: [{"rollouts": s, **_dict(pooled(m, s, n))} for s in sizes] for n in names} for m in ms
+        label(m): {n: [{"rollouts": s, **_dict(pooled(m, s, n))} for s in sizes] for n in names} for m in ms
     }
-    rows = tuple((METHODS[m], n, *[pooled(m, s, n) for s in sizes]) for n in names for m in ms)
-    rows += tuple((METHODS[m], "all", *[pooled(m, s, None) for s in sizes]) for m in ms)
+    rows = tuple((label(m), n, *[pooled(m, s, n) for s in sizes]) for n in names for m in ms)
+    rows += tuple((label(m), "all", *[pooled(m, s, None) for s in sizes]) for m in ms)
     per_task = tuple(
-        (f"{METHODS[m]} / {t}", *[_cell([r for n in names for r in res[(m, s, n, t)]]) for s in sizes])
+        (f"{label(m)} / {t}", *[cell([r for n in names for r in res[(m, s, n, t)]]) for s in sizes])
         for m in ms
         for t in c.exp.tasks
     )
@@ -305,6 +302,7 @@ def experiment_e3(run: RunDir) -> Experiment:
         ),
         series={
             "scaling": series,
+            "episodes": [Episodes.of(m, rs, size=k) for (m, k, _, _), rs in res.items() if rs],
             "settings": {n: list(v) for n, v in settings(run).items()},
             "training": {str(s): train[s] for s in sizes},
         },

@@ -1,6 +1,6 @@
 """E5 distilled: each search variant's ℓ* distilled into its own LFP, head and threshold, run closed loop.
 
-``experiment_e5`` (``phases/evaluate.py``) searches in every mode and replays each ℓ* open-loop; with
+``experiment_e5`` (``experiments/e5_ablation.py``) searches in every mode and replays each ℓ* open-loop; with
 ``evaluate.ablation_distilled`` it also runs the paper's version of the ablation, built here:
 
 - trajectory (the method): the run's own π^RFT, improvement head and calibrated q̂, nothing retrained;
@@ -43,6 +43,7 @@ from vlasteer.phases.rundir import RunDir
 from vlasteer.phases.rundir import require
 from vlasteer.phases.rundir import stage_seed
 from vlasteer.results import Cell
+from vlasteer.results import Episodes
 from vlasteer.rollouts.language_sources import ClosedLoopLFP
 from vlasteer.rollouts.language_sources import rows
 
@@ -335,6 +336,7 @@ def run_distilled(
         "refusal": {n: refusal(pooled[n]) for n in names if n != "vla"},
         "vla": success(pooled["vla"]),
         "not_distilled": {n: t["error"] for n, t in training.items() if "error" in t},
+        "episodes": [Episodes.of(m, rs) for (m, *_), rs in res.items() if rs],
         "combinations": [
             {
                 "variant": m,

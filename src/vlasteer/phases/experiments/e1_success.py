@@ -1,0 +1,110 @@
+"""E1: success by visual condition, semantic perturbation and task for every method (paired seeds)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from collections.abc import Sequence
+
+from vlasteer.methods import label
+from vlasteer.phases.experiments.common import Results
+from vlasteer.phases.experiments.common import cell
+from vlasteer.phases.experiments.common import episode_records
+from vlasteer.phases.experiments.common import pool
+from vlasteer.phases.experiments.common import scene
+from vlasteer.phases.rundir import RunDir
+from vlasteer.results import Experiment
+from vlasteer.results import Table
+
+
+def experiment_e1(
+    run: RunDir,
+    res: Results,
+    methods: Sequence[str],
+    skipped: Mapping[str, str] | None = None,
+    reused: Mapping[tuple[str, ...], int] | None = None,
+) -> Experiment:
+    """E1 from the training-task results ``res``; ``skipped`` gives the reason for each method not built,
+    ``reused`` the number of gate-refused episodes per (method, combination) taken from the VLA's."""
+    e = run.config.evaluate
+    tasks = run.config.exp.tasks
+    skipped = skipped or {}
+    cols = ("condition", *[label(m) for m in methods])
+    by_cond = tuple(
+        (scene(run, cond), *[cell(pool(res, m, condition=cond)) for m in methods]) for cond in e.conditions
+    )
+    everything = [[r for cond in e.conditions for r in pool(res, m, condition=cond)] for m in methods]
+    pooled = (("all", *[cell(rs) for rs in everything]),)
+    by_pert = tuple(
+        (
+            p,
+            *[
+                cell([r for cond in e.conditions for r in pool(res, m, condition=cond, perturbation=p)])
+                for m in methods
+            ],
+        )
+        for p in e.perturbations
+    )
+    by_task = tuple(
+        (
+            t,
+            *[
+                cell([r for cond in e.conditions for r in pool(res, m, condition=cond, task=t)])
+                for m in methods
+            ],
+        )
+        for t in tasks
+    )
+    reused = reused or {}
+    series = [
+        {
+            "method": m,
+            "condition": cond,
+            "perturbation": p,
+            "task": t,
+            "successes": int(sum(r.success for r in rs if r.ok)),
+            "n": int(sum(r.ok for r in rs)),
+            "errors": int(sum(not r.ok for r in rs)),
+        }
+        for (m, cond, p, t), rs in res.items()
+        if t in tasks
+    ]
+    notes = [
+        f"{e.rollouts} rollouts per (method, condition, perturbation, task) on identical seeds; success ± binomial s.e.",
+        f"ID/OOD relative to the LFP's training scene ({run.config.exp.condition!r}); 'nominal' is the VLA's own scene.",
+    ]
+    notes += [skipped[m] for m in e.methods if m in skipped]
+    if "vla_sft" in methods:
+        notes.append(
+            "VLA-SFT: the built-in VLA fine-tuned by flow-matching behaviour cloning on the successful ℓ* rollouts "
+            f"of D_RFT (the same episodes RFT trains on), {run.config.vla_sft.steps} steps, told the task instruction."
+        )
+    n_reused = {m: sum(k for key, k in reused.items() if key[0] == m) for m in methods}
+    if any(n_reused.values()):
+        notes.append(
+            "Gate-refused episodes are the VLA's episode on the same seed (the refused source passes the task "
+            "instruction to the same VLA, with the same initial state and noise), so they are taken from the "
+            "VLA's stored episode, not rerun: "
+            + ", ".join(f"{label(m)} {k}" for m, k in n_reused.items() if k)
+            + " episodes (RUN/store rows with meta reused_from)."
+        )
+    return Experiment(
+        "E1",
+        "Success by visual condition for every method",
+        tables=(
+            Table("Success rate by condition (pooled over tasks and paraphrases)", cols, by_cond + pooled),
+            Table(
+                "Success rate by semantic perturbation (pooled over conditions and tasks)",
+                ("perturbation", *cols[1:]),
+                by_pert,
+            ),
+            Table(
+                "Success rate by task (pooled over conditions and paraphrases)", ("task", *cols[1:]), by_task
+            ),
+        ),
+        series={
+            "success": series,
+            "id_conditions": [run.config.exp.condition],
+            "episodes": episode_records({k: v for k, v in res.items() if k[3] in tasks}, reused),
+        },
+        notes=tuple(notes),
+    )
