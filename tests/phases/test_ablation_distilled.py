@@ -214,14 +214,29 @@ def test_distilled_needs_the_ablation_searches() -> None:
         EvaluateConfig(ablation=False, ablation_distilled=True)
 
 
+def _episodes(rates: dict[str, float], n: int = 200) -> list:
+    """Paired episodes of each variant on n shared seeds (one uniform per seed, common to every arm)."""
+    from vlasteer.results import Episodes
+
+    u = np.random.default_rng(0).random(n)
+    seeds = tuple(range(n))
+    return [Episodes(a, "nominal", "nominal", TASK, seeds, tuple(u < p), (50,) * n) for a, p in rates.items()]
+
+
 def _e5(distilled: bool) -> Experiment:
     replay = {
         "open_loop": Cell(0.9, 0.05, 40),
         "phrase": Cell(0.9, 0.05, 40),
         "trajectory": Cell(0.1, 0.05, 40),
     }
-    series: dict = {"success": replay, "vla": Cell(0.5, 0.05, 40)}
+    series: dict = {
+        "success": replay,
+        "vla": Cell(0.5, 0.05, 40),
+        "episodes": _episodes({"open_loop": 0.9, "phrase": 0.9, "trajectory": 0.1}),
+    }
     if distilled:
+        series["replay_episodes"] = series["episodes"]
+        series["episodes"] = _episodes({"open_loop": 0.2, "phrase": 0.3, "trajectory": 0.6})
         series["distilled"] = {
             "success": {
                 "open_loop": Cell(0.2, 0.02, 400),
@@ -247,6 +262,13 @@ def test_q3_claims_use_the_distilled_numbers_when_present(tmp_path: Path) -> Non
     assert data.ablation(exp)["trajectory"].mean == pytest.approx(0.6)
     assert data.ablation_refusal(exp)["open_loop"].mean == pytest.approx(0.5)
     held = {c.id: c for c in claims.evaluate_claims({"E5": exp})}
+    # the distilled episodes decide: per-seed differences computed here, and their normal 95 % interval
+    eps = {r.arm: r for r in exp.series["episodes"]}
+    d = np.array(eps["trajectory"].success, float) - np.array(eps["open_loop"].success, float)
+    lo = d.mean() - 1.959964 * d.std(ddof=1) / np.sqrt(d.size)
+    assert held["Q3-open-loop"].interval.mean == pytest.approx(d.mean())
+    assert held["Q3-open-loop"].interval.lo == pytest.approx(lo, abs=1e-6)
+    assert lo > 0
     assert held["Q3-open-loop"].verdict == claims.HELD
     assert "refusal 30.0% vs 50.0%" in held["Q3-open-loop"].evidence
 
@@ -254,5 +276,5 @@ def test_q3_claims_use_the_distilled_numbers_when_present(tmp_path: Path) -> Non
     assert data.ablation_kind(old) == "replay"
     assert data.ablation_refusal(old) == {}
     replay = {c.id: c for c in claims.evaluate_claims({"E5": old})}
-    assert replay["Q3-phrase"].verdict == claims.NOT_HELD
+    assert replay["Q3-phrase"].verdict == claims.CONTRADICTED  # 0.1 against 0.9 on the same seeds
     assert "replayed open-loop" in replay["Q3-phrase"].evidence

@@ -242,4 +242,65 @@ def test_report_renders_e3_e5_e6_and_decides_their_claims(quick_run: dict) -> No
         assert heading in md
     claims = {c["id"]: c for c in json.loads((out / "claims.json").read_text())["claims"]}
     for cid in ("Q1-scaling", "Q3-open-loop", "Q3-phrase"):
-        assert claims[cid]["verdict"] in ("held", "did not hold"), claims[cid]
+        assert claims[cid]["verdict"] in ("held", "not resolved", "contradicted"), claims[cid]
+
+
+def test_refused_episodes_are_the_vlas_stored_once_and_give_the_e1_table_of_a_rerun(
+    quick_run: dict, tmp_path: Path
+) -> None:
+    """A gate-refused RFT/CP episode is copied from the VLA's episode of the same seed (not rerun), is
+    recorded as a copy, and evaluating without the copies gives the same E1 numbers."""
+    import dataclasses
+    import shutil
+
+    import pandas as pd
+
+    from vlasteer.phases.evaluate import rollouts
+    from vlasteer.phases.experiments.e1_success import experiment_e1
+    from vlasteer.phases.presets import load_snapshot
+    from vlasteer.phases.rundir import RunDir
+
+    run: Path = quick_run["run"]
+    parts = list((run / "store" / "episodes").glob("*.parquet"))
+    eps = pd.concat([pd.read_parquet(p) for p in parts])
+    gated = eps[eps["job"].str.match(r"eval/(rft|cp)/")]
+    copies = gated[gated["meta"].map(lambda m: "reused_from" in json.loads(m))]
+    refused = gated[gated["gate"] == False]  # noqa: E712 (pandas column comparison)
+    assert len(refused) > 0, "the quick run's gates refused nothing: the test would prove nothing"
+    assert sorted(copies["key"]) == sorted(refused["key"])  # every refusal was a copy, every copy a refusal
+    vla = eps[eps["job"].str.startswith("eval/vla/")].set_index(["job", "seed"])
+    for row in copies.itertuples():
+        source = vla.loc[(json.loads(row.meta)["reused_from"], row.seed)]
+        assert (row.success, row.length, list(row.prompts)) == (
+            source["success"],
+            source["length"],
+            list(source["prompts"]),
+        )
+    e1 = load_experiments(run)["E1"]
+    methods = ["vla", "rft", "cp", "nr"]
+    assert sum(r.reused for r in e1.series["episodes"] if r.arm in ("rft", "cp")) == len(copies)
+
+    # rerun the four methods without copies in a run directory with an empty store
+    shutil.copytree(run, tmp_path / "rerun", ignore=shutil.ignore_patterns("store", "report*"))
+    cfg = load_snapshot(tmp_path / "rerun" / "config.json")
+    cfg = dataclasses.replace(
+        cfg,
+        run=str(tmp_path / "rerun"),
+        progress=False,
+        evaluate=dataclasses.replace(cfg.evaluate, methods=tuple(methods), compose_methods=()),
+    )
+    rerun = RunDir(cfg)
+    res, reused = rollouts(rerun, reuse=False)
+    assert not any(reused.values())
+    again = experiment_e1(rerun, res, methods)
+    labels = ["VLA", "RFT", "CP", "NR"]
+    for table, table_again in zip(e1.tables, again.tables, strict=True):
+        cols = [table.columns.index(x) for x in labels]
+        for row, row_again in zip(table.rows, table_again.rows, strict=True):
+            assert row[0] == row_again[0]
+            assert [row[i] for i in cols] == list(row_again[1:]), (table.title, row[0])
+    gates = {(r["job"], r["seed"]): r["gate"] for r in rerun.store.episodes().to_dict("records")}
+    for row in refused.itertuples():
+        gate = gates[(row.job, row.seed)]
+        assert gate is not None  # the rerun's own gate refused the same episodes
+        assert not gate

@@ -31,9 +31,11 @@ from vlasteer.config import parse
 from vlasteer.config import write_json
 from vlasteer.errors import ConfigError
 from vlasteer.errors import VlasteerError
+from vlasteer.report.claims import CONTRADICTED
 from vlasteer.report.claims import HELD
-from vlasteer.report.claims import NOT_HELD
 from vlasteer.report.claims import NOT_MEASURED
+from vlasteer.report.claims import NOT_RESOLVED
+from vlasteer.report.claims import VERDICTS
 from vlasteer.report.claims import Claim
 from vlasteer.report.claims import evaluate_claims
 from vlasteer.report.media import Clip
@@ -103,7 +105,7 @@ QUESTIONS = {
     "Q3": "Is closed-loop language feedback necessary? (vs. open-loop prompt search)",
 }
 
-VERDICT_CLASS = {HELD: "held", NOT_HELD: "failed", NOT_MEASURED: "missing"}
+VERDICT_CLASS = {HELD: "held", NOT_RESOLVED: "unresolved", CONTRADICTED: "failed", NOT_MEASURED: "missing"}
 
 
 @dataclass(frozen=True)
@@ -241,7 +243,7 @@ table{border-collapse:collapse;margin:10px 0 4px;font-size:13px}caption{text-ali
 th,td{border:1px solid #ddd;padding:4px 8px;text-align:right}thead th{background:#f4f4f4;text-align:center}
 td.text{text-align:left}tbody th{text-align:left;font-weight:500;background:#fafafa}.caption{color:#666;font-size:12px;margin:0 0 10px}
 .badge{display:inline-block;padding:1px 8px;border-radius:10px;font-size:12px;font-weight:600;white-space:nowrap}
-.held{background:#d4edda;color:#155724}.failed{background:#f8d7da;color:#721c24}.missing{background:#e2e3e5;color:#383d41}
+.held{background:#d4edda;color:#155724}.unresolved{background:#fff3cd;color:#856404}.failed{background:#f8d7da;color:#721c24}.missing{background:#e2e3e5;color:#383d41}
 table.claims td{text-align:left;vertical-align:top}table.claims td.ev{font-size:12px}table.claims td.rule{font-size:11px;color:#555}
 .notrun{background:#f4f4f4;border-left:4px solid #999;padding:8px 12px;margin:8px 0}
 .paper{color:#666;font-size:13px;margin-top:-6px}img.plot{max-width:100%;border:1px solid #eee}
@@ -395,7 +397,13 @@ class _Context:
 
 
 def _counts(claims: Sequence[Claim]) -> dict[str, int]:
-    return {v: sum(c.verdict == v for c in claims) for v in (HELD, NOT_HELD, NOT_MEASURED)}
+    return {v: sum(c.verdict == v for c in claims) for v in VERDICTS}
+
+
+def counts_text(claims: Sequence[Claim]) -> str:
+    """E.g. "9 held, 3 not resolved, 0 contradicted, 1 not measured"."""
+    counts = _counts(claims)
+    return ", ".join(f"{counts[v]} {v}" for v in VERDICTS)
 
 
 FIXTURE_BANNER = (
@@ -421,15 +429,16 @@ def render_html(ctx: _Context) -> str:
         "<p class='summary'>"
         f"<span>experiments in this run: <b>{_h(present)}</b></span>"
         + (f"<span>not run: <b>{_h(', '.join(ctx.missing))}</b></span>" if ctx.missing else "")
-        + f"<span class='badge held'>{counts[HELD]} held</span>"
-        f"<span class='badge failed'>{counts[NOT_HELD]} did not hold</span>"
-        f"<span class='badge missing'>{counts[NOT_MEASURED]} not measured</span></p>"
+        + "".join(f"<span class='badge {VERDICT_CLASS[v]}'>{counts[v]} {_h(v)}</span>" for v in VERDICTS)
+        + "</p>"
     )
     # Claims.
     parts.append("<h2 id='claims'>Claims: did the paper's findings hold on this run?</h2>")
     parts.append(
-        "<p>Each claim is decided from this run's numbers by the rule beside it; standard errors come "
-        "from the stored cells. “Not measured” means the experiment it needs was not run.</p>"
+        "<p>Each claim is a paired difference on the seeds both methods ran, with its 95 % interval, "
+        "decided by the rule beside it: <b>held</b> (the interval lies on the claimed side), <b>not "
+        "resolved</b> (it contains the bound), <b>contradicted</b> (it lies on the other side). "
+        "“Not measured” means the experiment it needs was not run.</p>"
     )
     for q, text in QUESTIONS.items():
         rows = [c for c in ctx.claims if c.question == q]
@@ -529,11 +538,10 @@ def render_markdown(ctx: _Context) -> str:
     ]
     if ctx.fixture:
         lines += [f"> **Synthetic fixture.** {FIXTURE_BANNER}", ""]
-    counts = _counts(ctx.claims)
     lines += [
         f"Experiments in this run: {', '.join(ctx.ids) or 'none'}"
         + (f"; not run: {', '.join(ctx.missing)}" if ctx.missing else "")
-        + f". Claims: {counts[HELD]} held, {counts[NOT_HELD]} did not hold, {counts[NOT_MEASURED]} not measured.",
+        + f". Claims: {counts_text(ctx.claims)}.",
         "",
         "## Claims",
         "",
@@ -593,16 +601,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         write_fixture(cfg.run, variant=cfg.example_variant)
         print(f"wrote a synthetic fixture run (made-up numbers) to {cfg.run}", file=sys.stderr)
     report = build_report(cfg.run, cfg.out, clips=cfg.clips, max_inline_mb=cfg.max_inline_mb)
-    counts = _counts(report.claims)
     if report.missing:
         print(
             f"not run in this run: {', '.join(report.missing)} (the report says how to run them)",
             file=sys.stderr,
         )
-    print(
-        f"claims: {counts[HELD]} held, {counts[NOT_HELD]} did not hold, {counts[NOT_MEASURED]} not measured",
-        file=sys.stderr,
-    )
+    print(f"claims: {counts_text(report.claims)}", file=sys.stderr)
     print(f"report: {report.html}")
     print(f"markdown: {report.markdown}")
     return 0

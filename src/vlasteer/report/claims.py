@@ -1,10 +1,19 @@
-"""The paper's claims, each decided from this run's numbers by a stated rule.
+"""The paper's claims, each decided from this run's episodes by a paired interval and a stated rule.
 
-A claim is "held", "did not hold" or "not measured". Differences use standard errors: "A beats B"
-holds only when mean(A) - mean(B) exceeds one standard error of the difference,
-se = sqrt(se_A^2 + se_B^2) (treating the two estimates as independent, which is conservative when
-they share seeds). "A is at least B" holds unless A falls short of B by more than that one s.e.
-Nothing here knows the expected answer: flip the numbers and the verdict flips.
+Every comparison of two methods is a paired difference on the seeds both ran (``report/pairs.py``):
+per combination the two arms' episodes are matched by seed, the per-episode differences of all
+combinations are pooled, and ``vlasteer.stats.paired`` gives the mean with its 95 % interval (normal,
+or a seeded bootstrap over episodes below 30 pairs; the evidence says which). The verdict is
+three-valued (``stats.paired.verdict``):
+
+- *held*: the interval lies on the claimed side;
+- *not resolved*: it contains the bound;
+- *contradicted*: it lies on the other side.
+
+"A beats B" uses the two-sided 95 % interval and bound 0. "At least" claims (Q1-scaling, the FPR
+bound) state a margin and use a one-sided 95 % interval. A claim whose experiment did not run, or
+whose records have no pairs, is *not measured*. Nothing here knows the expected answer: reverse
+the effect and the verdict reverses.
 """
 
 from __future__ import annotations
@@ -14,16 +23,46 @@ from collections.abc import Callable
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-import vlasteer.report.data as data
-from vlasteer.results import Cell
+import numpy as np
+
+from vlasteer.methods import label
+from vlasteer.report import data
+from vlasteer.report.pairs import Arm
+from vlasteer.report.pairs import Cells
+from vlasteer.report.pairs import means
+from vlasteer.report.pairs import n_pairs
+from vlasteer.report.pairs import paired_cells
 from vlasteer.results import Experiment
+from vlasteer.results import episodes
+from vlasteer.stats.paired import PairedDiff
+from vlasteer.stats.paired import paired_difference
+from vlasteer.stats.paired import pooled_difference
+from vlasteer.stats.paired import verdict
 
 HELD = "held"
-NOT_HELD = "did not hold"
+NOT_RESOLVED = "not resolved"
+CONTRADICTED = "contradicted"
 NOT_MEASURED = "not measured"
+VERDICTS = (HELD, NOT_RESOLVED, CONTRADICTED, NOT_MEASURED)
 
-BEATS_RULE = "held if mean(A) − mean(B) > 1 s.e. of the difference, s.e. = √(s.e.A² + s.e.B²)"
-AT_LEAST_RULE = "held unless mean(A) falls below mean(B) by more than 1 s.e. of the difference"
+LEVEL = 0.95
+SCALING_MARGIN = 0.05
+"""Q1-scaling: "matches or beats" means RFT falls short of VLA-SFT by less than 5 pp."""
+FPR_MARGIN = 0.05
+"""Q2-fpr / Q2-track: "FPR ≤ α" means the FPR exceeds α by less than 5 pp."""
+
+BEATS_RULE = (
+    "paired difference A − B on shared seeds, 95 % two-sided interval: held if it lies above 0, "
+    "contradicted if below 0, not resolved if it contains 0"
+)
+
+
+def at_least_rule(margin: float) -> str:
+    return (
+        f"paired difference A − B on shared seeds with margin δ = {100 * margin:g} pp: held if the one-sided "
+        f"95 % lower bound is above −δ, contradicted if the one-sided 95 % upper bound is below −δ, else "
+        "not resolved"
+    )
 
 
 @dataclass(frozen=True)
@@ -33,207 +72,172 @@ class Claim:
     """"Q1", "Q2" or "Q3"."""
     statement: str
     verdict: str
+    """One of ``VERDICTS``."""
     evidence: str
-    """The numbers the verdict rests on, in words."""
+    """The numbers the verdict rests on, in words, with the interval."""
     rule: str
     experiments: tuple[str, ...]
+    interval: PairedDiff | None = None
+    """The interval the verdict was read from (None when not measured or decided otherwise)."""
+    margin: float = 0.0
 
 
-def pct(cell: Cell | float | None) -> str:
-    if cell is None:
-        return "n/a"
-    if isinstance(cell, Cell):
-        return f"{100 * cell.mean:.1f} ± {100 * cell.se:.1f}%"
-    return f"{100 * cell:.1f}%"
+def pct(x: float) -> str:
+    return f"{100 * x:.1f}%"
 
 
-@dataclass(frozen=True)
-class Comparison:
-    a: Cell
-    b: Cell
+def interval_text(d: PairedDiff, unit: str = "pp") -> str:
+    """E.g. "+5.2 pp, 95 % CI [+1.0, +9.4] (paired normal, n = 168)"; one-sided: "≥ +1.0"."""
+    scale = 100.0 if unit == "pp" else 1.0
 
-    @property
-    def diff(self) -> float:
-        return self.a.mean - self.b.mean
+    def f(x: float) -> str:
+        return f"{scale * x:+.1f}"
 
-    @property
-    def se(self) -> float:
-        return math.hypot(self.a.se, self.b.se)
-
-    def beats(self) -> bool:
-        return self.diff > self.se
-
-    def at_least(self) -> bool:
-        return self.diff >= -self.se
-
-    def signal(self) -> str:
-        """Plain words for how the difference compares with its standard error."""
-        if self.diff > self.se:
-            return "A ahead by more than 1 s.e."
-        if self.diff < -self.se:
-            return "B ahead by more than 1 s.e."
-        return "within 1 s.e.: no difference resolved at this sample size"
-
-    def words(self, name_a: str, name_b: str, percent: bool = True) -> str:
-        signal = self.signal().replace("A ahead", f"{name_a} ahead").replace("B ahead", f"{name_b} ahead")
-        if percent:
-            return (
-                f"{name_a} {pct(self.a)} vs {name_b} {pct(self.b)} "
-                f"(difference {100 * self.diff:+.1f} pp, s.e. {100 * self.se:.1f} pp; {signal})"
-            )
-        return (
-            f"{name_a} {self.a.mean:.1f} ± {self.a.se:.1f} vs {name_b} {self.b.mean:.1f} ± {self.b.se:.1f} "
-            f"(difference {self.diff:+.1f}, s.e. {self.se:.1f}; {signal})"
-        )
+    if d.sided == "two":
+        span = f"{100 * d.level:g} % CI [{f(d.lo)}, {f(d.hi)}]"
+    elif d.sided == "lower":
+        span = f"one-sided {100 * d.level:g} % bound ≥ {f(d.lo)} (upper {f(d.hi)})"
+    else:
+        span = f"one-sided {100 * d.level:g} % bound ≤ {f(d.hi)} (lower {f(d.lo)})"
+    return f"{f(d.mean)} {unit}, {span} (paired {d.method}, n = {d.n})"
 
 
-def _all_hold(checks: list[tuple[bool, str]]) -> tuple[str, str]:
-    if not checks:
-        return NOT_MEASURED, ""
-    verdict = HELD if all(ok for ok, _ in checks) else NOT_HELD
-    return verdict, "; ".join(text + ("" if ok else " ✗") for ok, text in checks)
+def _not_measured(cid: str, q: str, statement: str, why: str, rule: str, exps: tuple[str, ...]) -> Claim:
+    return Claim(cid, q, statement, NOT_MEASURED, why, rule, exps)
 
 
-def _missing(eid: str, what: str) -> str:
+def _compare(
+    cid: str,
+    q: str,
+    statement: str,
+    cells: Cells,
+    names: tuple[str, str],
+    exps: tuple[str, ...],
+    where: str,
+    missing: str,
+    margin: float = 0.0,
+    unit: str = "pp",
+) -> Claim:
+    """The claim "A beats B" (margin 0) or "A is at least B − margin" on paired ``cells``."""
+    rule = BEATS_RULE if margin == 0 else at_least_rule(margin)
+    if n_pairs(cells) < 2:
+        return _not_measured(cid, q, statement, missing, rule, exps)
+    sided = "two" if margin == 0 else "lower"
+    d = pooled_difference(cells, level=LEVEL, sided=sided, seed=0)
+    a, b = means(cells)
+    value = (lambda x: pct(x)) if unit == "pp" else (lambda x: f"{x:.1f}")
+    evidence = (
+        f"{where}: {names[0]} {value(a)} vs {names[1]} {value(b)} on {d.n} paired episodes; "
+        f"{names[0]} − {names[1]} = {interval_text(d, unit)}"
+    )
+    return Claim(cid, q, statement, verdict(d, "greater", margin), evidence, rule, exps, d, margin)
+
+
+def _absent(exps: Mapping[str, Experiment], eid: str, what: str) -> str:
+    if eid not in exps:
+        return f"{eid} was not run."
     return f"{eid} has no {what} in this run."
 
 
 def q1_id_ood(exps: Mapping[str, Experiment], rival: str, ood: bool) -> Claim:
     where = "out of distribution" if ood else "in distribution"
-    cid = f"Q1-{'ood' if ood else 'id'}-{rival.lower()}"
-    statement = f"RFT beats {rival} {where} (ID = the LFP's training scene, pooled over conditions)."
+    cid = f"Q1-{'ood' if ood else 'id'}-{rival.replace('_', '-')}"
+    statement = f"RFT beats {label(rival)} {where} (ID = the LFP's training scene, pooled over conditions)."
     exp = exps.get("E1")
-    grid = data.success_grid(exp)
-    ids = data.id_conditions(exp, grid.inner)
-    # Only conditions where both were measured, so the pooled numbers compare the same episodes' settings.
-    conds = [
-        c
-        for c in grid.inner
-        if (c not in ids) == ood and not data.is_pooled(c) and grid.get("RFT", c) and grid.get(rival, c)
-    ]
-    rft = data.pool(grid.get("RFT", c) for c in conds)
-    other = data.pool(grid.get(rival, c) for c in conds)
-    if rft is None or other is None:
-        if exp is None:
-            evidence = "E1 was not run."
-        elif rival not in grid.cells:
-            evidence = f"E1 has no {rival} column in this run (see its notes)."
-        else:
-            evidence = _missing("E1", f"{where} conditions with both RFT and {rival}")
-        return Claim(cid, "Q1", statement, NOT_MEASURED, evidence, BEATS_RULE, ("E1",))
-    cmp = Comparison(rft, other)
-    evidence = f"pooled over {', '.join(conds)}: " + cmp.words("RFT", rival)
-    return Claim(cid, "Q1", statement, HELD if cmp.beats() else NOT_HELD, evidence, BEATS_RULE, ("E1",))
+    ids = set(exp.series.get("id_conditions", [])) if exp is not None else set()
+    records = episodes(exp)
+    cells = paired_cells(records, Arm("rft"), Arm(rival), where=lambda r: (r.condition not in ids) == ood)
+    conds = sorted({c[0] for c in cells})
+    missing = _absent(exps, "E1", f"paired RFT and {label(rival)} episodes {where}")
+    return _compare(
+        cid,
+        "Q1",
+        statement,
+        cells,
+        ("RFT", label(rival)),
+        ("E1",),
+        f"pooled over {', '.join(conds)}",
+        missing,
+    )
 
 
 def q1_compose(exps: Mapping[str, Experiment]) -> Claim:
     statement = "RFT steers the VLA in unseen Compose tasks: it beats the VLA pooled over Compose tasks."
-    exp = exps.get("E2")
-    grid = data.success_grid(exp)
-    rft, vla = data.pool(grid.cells.get("RFT", {}).values()), data.pool(grid.cells.get("VLA", {}).values())
-    if rft is None or vla is None:
-        return Claim(
-            "Q1-compose",
-            "Q1",
-            statement,
-            NOT_MEASURED,
-            "E2 was not run." if exp is None else _missing("E2", "RFT and VLA cells"),
-            BEATS_RULE,
-            ("E2",),
-        )
-    cmp = Comparison(rft, vla)
-    tasks = len(grid.cells.get("RFT", {}))
-    plural = "task" if tasks == 1 else "tasks"
-    return Claim(
-        "Q1-compose",
-        "Q1",
-        statement,
-        HELD if cmp.beats() else NOT_HELD,
-        f"pooled over {tasks} Compose {plural}: " + cmp.words("RFT", "VLA"),
-        BEATS_RULE,
-        ("E2",),
-    )
+    cells = paired_cells(episodes(exps.get("E2")), Arm("rft"), Arm("vla"))
+    tasks = len({c[2] for c in cells})
+    missing = _absent(exps, "E2", "paired RFT and VLA episodes")
+    where = f"pooled over {tasks} Compose task{'s' if tasks != 1 else ''}"
+    return _compare("Q1-compose", "Q1", statement, cells, ("RFT", "VLA"), ("E2",), where, missing)
 
 
 def q1_scaling(exps: Mapping[str, Experiment]) -> Claim:
     """The paper: RFT with 10 rollouts matches or beats VLA-SFT with 50. A run with other sizes compares
     RFT at its smallest size against VLA-SFT at its largest (the paper's 10 and 50)."""
-    exp = exps.get("E3")
-    curves = data.scaling(exp)
-    rft, sft = curves.get("RFT", {}), curves.get("VLA-SFT", {})
-    rft_sizes = sorted({k for by in rft.values() for k in by})
-    sft_sizes = sorted({k for by in sft.values() for k in by})
+    records = episodes(exps.get("E3"))
+    rft_sizes = sorted({r.size for r in records if r.arm == "rft"})
+    sft_sizes = sorted({r.size for r in records if r.arm == "vla_sft"})
     lo_k = rft_sizes[0] if rft_sizes else 10
     hi_k = sft_sizes[-1] if sft_sizes else 50
     statement = (
-        f"RFT with {lo_k} successful rollouts matches or beats VLA-SFT with {hi_k}, in every setting"
+        f"RFT with {lo_k} successful rollouts matches or beats VLA-SFT with {hi_k}, pooled over the settings"
         + (" (the paper: 10 and 50)." if (lo_k, hi_k) != (10, 50) else ".")
     )
-    checks = []
-    for setting in rft:
-        if data.is_pooled(setting):
-            continue
-        lo, hi = rft[setting].get(lo_k), sft.get(setting, {}).get(hi_k)
-        if lo is not None and hi is not None:
-            cmp = Comparison(lo, hi)
-            checks.append((cmp.at_least(), f"{setting}: " + cmp.words(f"RFT@{lo_k}", f"VLA-SFT@{hi_k}")))
-    verdict, evidence = _all_hold(checks)
-    if not checks:
-        evidence = (
-            "E3 was not run." if exp is None else _missing("E3", f"RFT@{lo_k} and VLA-SFT@{hi_k} points")
-        )
-    return Claim(
+    cells = paired_cells(records, Arm("rft", lo_k), Arm("vla_sft", hi_k))
+    settings = sorted({f"{c[0]}/{c[1]}" for c in cells})
+    missing = _absent(exps, "E3", f"paired RFT@{lo_k} and VLA-SFT@{hi_k} episodes")
+    claim = _compare(
         "Q1-scaling",
         "Q1",
         statement,
-        verdict,
-        evidence,
-        f"A = RFT@{lo_k}, B = VLA-SFT@{hi_k} (the smallest and largest sizes run); " + AT_LEAST_RULE,
+        cells,
+        (f"RFT@{lo_k}", f"VLA-SFT@{hi_k}"),
         ("E3",),
+        f"pooled over {', '.join(settings)}",
+        missing,
+        margin=SCALING_MARGIN,
     )
+    rule = f"A = RFT@{lo_k}, B = VLA-SFT@{hi_k} (the smallest and largest sizes run); " + claim.rule
+    return Claim(**{**claim.__dict__, "rule": rule})
 
 
 def q2_refusal(exps: Mapping[str, Experiment], a: str, b: str, statement: str, cid: str) -> Claim:
-    exp = exps.get("E4")
-    success = data.refusal_success(exp)
-    if a not in success or b not in success:
-        evidence = "E4 was not run." if exp is None else _missing("E4", f"{a} and {b} success")
-        return Claim(cid, "Q2", statement, NOT_MEASURED, evidence, BEATS_RULE, ("E4",))
-    cmp = Comparison(success[a], success[b])
-    return Claim(
-        cid, "Q2", statement, HELD if cmp.beats() else NOT_HELD, cmp.words(a, b), BEATS_RULE, ("E4",)
-    )
+    cells = paired_cells(episodes(exps.get("E4")), Arm(a), Arm(b))
+    missing = _absent(exps, "E4", f"paired {label(a)} and {label(b)} episodes")
+    where = "all evaluation combinations"
+    return _compare(cid, "Q2", statement, cells, (label(a), label(b)), ("E4",), where, missing)
 
 
 def q2_fpr_at_alpha(exps: Mapping[str, Experiment]) -> Claim:
     exp = exps.get("E4")
     alpha = data.target_alpha(exp)
     statement = f"Conformal calibration controls harmful steering: empirical FPR ≤ α at α = {alpha:g}."
-    rule = "held if the empirical FPR at α is at most α + 1 s.e. (the guarantee is on the expected FPR)"
-    point = next((p for p in data.alpha_sweep(exp) if abs(p.alpha - alpha) < 1e-9), None)
-    if point is not None and math.isfinite(point.fpr_mean):
-        se = point.fpr_se if math.isfinite(point.fpr_se) else 0.0
-        ok = point.fpr_mean <= alpha + se
-        evidence = (
-            f"α sweep at α = {alpha:g}: empirical FPR {pct(point.fpr_mean)} ± {100 * se:.1f} "
-            f"(mean ± s.e. over {point.n_splits or '?'} splits)"
-        )
-    else:
-        rates = data.confusion(exp).get("CP", {})
-        fpr = rates.get("fpr", math.nan)
-        if not math.isfinite(fpr):
-            evidence = "E4 was not run." if exp is None else _missing("E4", "α sweep or CP confusion matrix")
-            return Claim("Q2-fpr", "Q2", statement, NOT_MEASURED, evidence, rule, ("E4",))
-        harmful = rates.get("n_harmful", 0)
-        se = math.sqrt(fpr * (1 - fpr) / harmful) if harmful else 0.0
-        ok = fpr <= alpha + se
-        evidence = f"CP confusion matrix: FPR {pct(fpr)}" + (
-            f" ± {100 * se:.1f} (binomial s.e. over {int(harmful)} harmful episodes)" if harmful else ""
-        )
-    rft_fpr = data.confusion(exp).get("RFT", {}).get("fpr")
-    if rft_fpr is not None and math.isfinite(rft_fpr):
-        evidence += f"; uncalibrated RFT (threshold 0) FPR {pct(rft_fpr)}"
-    return Claim("Q2-fpr", "Q2", statement, HELD if ok else NOT_HELD, evidence, rule, ("E4",))
+    rule = (
+        f"per harmful evaluation combination (Δ̂ < 0), the fraction of its episodes CP steers; their mean "
+        f"minus α with a one-sided 95 % upper bound: held if it is below the margin δ = {100 * FPR_MARGIN:g} "
+        "pp, contradicted if the one-sided 95 % lower bound is above δ, else not resolved (the combination "
+        "is the unit: its episodes share one label)"
+    )
+    rows = exp.series.get("test_examples", []) if exp is not None else []
+    q_hat = exp.series.get("q_hat") if exp is not None else None
+    harmful: dict[str, list[bool]] = {}
+    if q_hat is not None:
+        q = float(q_hat)
+        for r in rows:
+            if r["delta_hat"] < 0:
+                harmful.setdefault(r["combo"], []).append(r["score"] >= q)
+    if len(harmful) < 2:
+        why = _absent(exps, "E4", "CP threshold with at least 2 harmful evaluation combinations")
+        return _not_measured("Q2-fpr", "Q2", statement, why, rule, ("E4",))
+    fractions = np.array([np.mean(v) for v in harmful.values()])
+    d = paired_difference(fractions, np.full(fractions.size, alpha), level=LEVEL, sided="upper", seed=0)
+    n_rows = sum(len(v) for v in harmful.values())
+    evidence = (
+        f"CP (q̂ = {float(q_hat):.4g}) steers {pct(float(fractions.mean()))} of harmful episodes, averaged over "
+        f"{fractions.size} harmful combinations ({n_rows} episodes); FPR − α = {interval_text(d)}"
+    )
+    return Claim(
+        "Q2-fpr", "Q2", statement, verdict(d, "less", FPR_MARGIN), evidence, rule, ("E4",), d, FPR_MARGIN
+    )
 
 
 def _spearman(x: list[float], y: list[float]) -> float:
@@ -250,85 +254,112 @@ def _spearman(x: list[float], y: list[float]) -> float:
 
 def q2_tracks_alpha(exps: Mapping[str, Experiment]) -> Claim:
     statement = "Empirical FPR tracks the target α across the sweep (the reliability diagram)."
+    z = 1.959963984540054
     rule = (
-        "held if FPR rises with α (Spearman ρ ≥ 0.8) and no point lies above the diagonal by more than "
-        "1 s.e. + 0.02"
+        f"per α, FPR ± {z:.2f} s.e. over splits against α + δ (δ = {100 * FPR_MARGIN:g} pp): held if FPR rises "
+        "with α (Spearman ρ ≥ 0.8) and every upper end is below α + δ; contradicted if ρ < 0.5 or some lower "
+        "end is above α + δ; else not resolved"
     )
     exp = exps.get("E4")
     points = [p for p in data.alpha_sweep(exp) if math.isfinite(p.fpr_mean)]
     if len(points) < 3:
-        evidence = "E4 was not run." if exp is None else _missing("E4", "α sweep with at least 3 levels")
-        return Claim("Q2-track", "Q2", statement, NOT_MEASURED, evidence, rule, ("E4",))
+        why = _absent(exps, "E4", "α sweep with at least 3 levels")
+        return _not_measured("Q2-track", "Q2", statement, why, rule, ("E4",))
     rho = _spearman([p.alpha for p in points], [p.fpr_mean for p in points])
-    over = [p for p in points if p.fpr_mean > p.alpha + (p.fpr_se if math.isfinite(p.fpr_se) else 0.0) + 0.02]
-    ok = rho >= 0.8 and not over
-    text = ", ".join(f"α={p.alpha:.2f}: {100 * p.fpr_mean:.1f}%" for p in points)
-    evidence = f"Spearman ρ = {rho:.2f}; {text}"
-    if over:
-        evidence += "; above the diagonal at α = " + ", ".join(f"{p.alpha:.2f}" for p in over)
-    return Claim("Q2-track", "Q2", statement, HELD if ok else NOT_HELD, evidence, rule, ("E4",))
+
+    def se(p) -> float:
+        return p.fpr_se if math.isfinite(p.fpr_se) else 0.0
+
+    above = [p for p in points if p.fpr_mean - z * se(p) > p.alpha + FPR_MARGIN]
+    unsure = [p for p in points if p.fpr_mean + z * se(p) >= p.alpha + FPR_MARGIN]
+    if rho < 0.5 or above:
+        decided = CONTRADICTED
+    elif rho >= 0.8 and not unsure:
+        decided = HELD
+    else:
+        decided = NOT_RESOLVED
+    text = ", ".join(f"α={p.alpha:.2f}: {100 * p.fpr_mean:.1f} ± {100 * z * se(p):.1f}%" for p in points)
+    evidence = f"Spearman ρ = {rho:.2f}; FPR ± the 95 % half-width over splits: {text}"
+    if above:
+        evidence += "; above α + δ at α = " + ", ".join(f"{p.alpha:.2f}" for p in above)
+    return Claim("Q2-track", "Q2", statement, decided, evidence, rule, ("E4",), margin=FPR_MARGIN)
+
+
+VARIANT_NAMES = {
+    "open_loop": "open-loop static rewrite",
+    "phrase": "phrase-level",
+    "trajectory": "trajectory-level",
+}
 
 
 def q3_ablation(exps: Mapping[str, Experiment], rival: str, statement: str, cid: str) -> Claim:
     exp = exps.get("E5")
-    cells = data.ablation(exp)
-    names = {
-        "open_loop": "open-loop static rewrite",
-        "phrase": "phrase-level",
-        "trajectory": "trajectory-level",
-    }
-    if "trajectory" not in cells or rival not in cells:
-        evidence = "E5 was not run." if exp is None else _missing("E5", f"trajectory and {rival} success")
-        return Claim(cid, "Q3", statement, NOT_MEASURED, evidence, BEATS_RULE, ("E5",))
-    cmp = Comparison(cells["trajectory"], cells[rival])
-    evidence = cmp.words(names["trajectory"], names[rival])
-    if data.ablation_kind(exp) == "distilled":
-        evidence += "; each variant distilled into its own calibrated policy (CP), closed loop"
+    cells = paired_cells(episodes(exp), Arm("trajectory"), Arm(rival))
+    distilled = data.ablation_kind(exp) == "distilled"
+    how = (
+        "each variant distilled into its own calibrated policy (CP), closed loop"
+        if distilled
+        else "each variant's ℓ* replayed open-loop (not distilled: run with --evaluate.ablation-distilled "
+        "for the paper's calibrated closed-loop comparison)"
+    )
+    missing = _absent(exps, "E5", f"paired trajectory and {rival} episodes")
+    claim = _compare(
+        cid,
+        "Q3",
+        statement,
+        cells,
+        (VARIANT_NAMES["trajectory"], VARIANT_NAMES[rival]),
+        ("E5",),
+        how,
+        missing,
+    )
+    if distilled and claim.verdict != NOT_MEASURED:
         refused = data.ablation_refusal(exp)
         if "trajectory" in refused and rival in refused:
-            evidence += f"; refusal {pct(refused['trajectory'].mean)} vs {pct(refused[rival].mean)}"
-    else:
-        evidence += (
-            "; each variant's ℓ* replayed open-loop (not distilled: run with --evaluate.ablation-distilled "
-            "for the paper's calibrated closed-loop comparison)"
-        )
-    return Claim(cid, "Q3", statement, HELD if cmp.beats() else NOT_HELD, evidence, BEATS_RULE, ("E5",))
+            extra = f"; refusal {pct(refused['trajectory'].mean)} vs {pct(refused[rival].mean)}"
+            claim = Claim(**{**claim.__dict__, "evidence": claim.evidence + extra})
+    return claim
 
 
 def q3_length(exps: Mapping[str, Experiment]) -> Claim:
     statement = "Steering shortens successful trajectories: RFT's are shorter than the VLA's (pooled)."
-    rule = "held if mean(VLA) − mean(RFT) > 1 s.e. of the difference (lengths in control steps)"
-    exp = exps.get("E7")
-    grid = data.length_grid(exp)
-    tasks = [t for t in grid.cells.get("RFT", {}) if t in grid.cells.get("VLA", {}) and not data.is_pooled(t)]
-    rft = data.pool(grid.get("RFT", t) for t in tasks)
-    vla = data.pool(grid.get("VLA", t) for t in tasks)
-    if rft is None or vla is None:
-        evidence = "E7 was not run." if exp is None else _missing("E7", "RFT and VLA lengths")
-        return Claim("Q3-length", "Q3", statement, NOT_MEASURED, evidence, rule, ("E7",))
-    cmp = Comparison(vla, rft)
-    per_task = ", ".join(
-        f"{t} {100 * (grid.get('RFT', t).mean / grid.get('VLA', t).mean - 1):+.0f}%" for t in tasks
+    cells = paired_cells(
+        episodes(exps.get("E1")),
+        Arm("vla"),
+        Arm("rft"),
+        value=lambda r, i: float(r.length[i]),
+        keep=lambda ra, i, rb, j: ra.success[i] and rb.success[j],
     )
-    evidence = f"pooled over {', '.join(tasks)}: " + cmp.words("VLA", "RFT", percent=False)
-    evidence += f"; RFT vs VLA: {per_task}"
-    return Claim("Q3-length", "Q3", statement, HELD if cmp.beats() else NOT_HELD, evidence, rule, ("E7",))
+    missing = _absent(exps, "E1", "seeds where both RFT and the VLA succeeded")
+    claim = _compare(
+        "Q3-length",
+        "Q3",
+        statement,
+        cells,
+        ("VLA", "RFT"),
+        ("E1", "E7"),
+        "seeds where both succeeded (lengths in control steps)",
+        missing,
+        unit="steps",
+    )
+    rule = "lengths paired on the seeds where both RFT and the VLA succeeded; " + BEATS_RULE
+    return Claim(**{**claim.__dict__, "rule": rule})
 
 
 CLAIMS: tuple[Callable[[Mapping[str, Experiment]], Claim], ...] = (
-    lambda e: q1_id_ood(e, "VLA", ood=False),
-    lambda e: q1_id_ood(e, "VLA-SFT", ood=False),
-    lambda e: q1_id_ood(e, "VLA", ood=True),
-    lambda e: q1_id_ood(e, "VLA-SFT", ood=True),
+    lambda e: q1_id_ood(e, "vla", ood=False),
+    lambda e: q1_id_ood(e, "vla_sft", ood=False),
+    lambda e: q1_id_ood(e, "vla", ood=True),
+    lambda e: q1_id_ood(e, "vla_sft", ood=True),
     q1_scaling,
     q1_compose,
     lambda e: q2_refusal(
-        e, "RFT", "NR", "Refusal improves success: RFT (threshold 0) beats never refusing (NR).", "Q2-refusal"
+        e, "rft", "nr", "Refusal improves success: RFT (threshold 0) beats never refusing (NR).", "Q2-refusal"
     ),
     lambda e: q2_refusal(
         e,
-        "CP",
-        "RFT",
+        "cp",
+        "rft",
         f"Conformalisation improves success further: CP (α = {data.target_alpha(e.get('E4')):g}) beats RFT.",
         "Q2-conformal",
     ),

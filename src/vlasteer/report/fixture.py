@@ -14,13 +14,16 @@ the reference for the ``series`` layout described in ``docs/report.md``.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
 from vlasteer.errors import ConfigError
+from vlasteer.methods import METHODS
 from vlasteer.results import Cell
+from vlasteer.results import Episodes
 from vlasteer.results import Experiment
 from vlasteer.results import Table
 
@@ -60,21 +63,62 @@ def _cell(rng: np.random.Generator, p: float, n: int) -> Cell:
     return Cell.success_rate(int(rng.binomial(n, min(max(p, 0.0), 1.0))), n)
 
 
+def _draw(
+    rng: np.random.Generator,
+    rates: Mapping[tuple[str, int], float],
+    combo: tuple[str, str, str],
+    n: int,
+    lengths: Mapping[str, float] | None = None,
+) -> dict[tuple[str, int], Episodes]:
+    """Episodes of every (arm, size) in ``rates`` on n shared seeds of one combination.
+
+    Seed i draws one uniform shared by every arm and succeeds where it falls below the arm's rate
+    (common random numbers), which is how shared seeds correlate real methods' outcomes. Lengths: a
+    per-seed base length times the arm's factor in ``lengths`` (1 when absent).
+    """
+    u = rng.random(n)
+    base = np.clip(rng.normal(150.0, 25.0, n), 40, 400)
+    seeds = tuple(range(1000, 1000 + n))
+    out = {}
+    for (arm, size), p in rates.items():
+        factor = (lengths or {}).get(arm, 1.0)
+        steps = np.round(base * factor + rng.normal(0.0, 4.0, n)).astype(int)
+        out[(arm, size)] = Episodes(arm, *combo, seeds, tuple(u < p), tuple(steps), size=size)
+    return out
+
+
+def _rate(records: Sequence[Episodes]) -> Cell:
+    return Cell.success_rate(sum(sum(r.success) for r in records), sum(len(r.seeds) for r in records))
+
+
 def _swap(rates: dict[str, float], a: str, b: str) -> dict[str, float]:
     out = dict(rates)
     out[a], out[b] = rates[b], rates[a]
     return out
 
 
-def e1(rng: np.random.Generator, flipped: bool, n: int = 350) -> Experiment:
+NAME = {v: k for k, v in METHODS.items()}
+PERTURBATIONS = ("nominal", "sood1", "sood2", "sood3", "sood4")
+
+
+def e1(rng: np.random.Generator, flipped: bool, seeds: int = 10) -> Experiment:
     success: dict[str, dict[str, Cell]] = {m: {} for m in E1_METHODS}
+    records: list[Episodes] = []
+    factor = {"sft": 0.93, "rft": 1.08 if flipped else 0.85, "cp": 1.05 if flipped else 0.88}
     for cond, rates in _E1_RATES.items():
         by_method = dict(zip(E1_METHODS, rates, strict=False))
         if flipped:  # steering now hurts: RFT and CP trade places with VLA
             by_method = {**by_method, "RFT": rates[0] - 0.08, "CP": rates[0] - 0.05, "VLA": rates[4]}
+        drawn = [
+            _draw(rng, {(NAME[m], 0): p for m, p in by_method.items()}, (cond, pert, task), seeds, factor)
+            for pert in PERTURBATIONS
+            for task in TRAIN_TASKS
+        ]
         for m in E1_METHODS:
-            success[m][cond] = _cell(rng, by_method[m], n)
+            success[m][cond] = _rate([d[(NAME[m], 0)] for d in drawn])
+        records += [r for d in drawn for r in d.values()]
     rows = tuple((c, role, *(success[m][c] for m in E1_METHODS)) for c, role in CONDITIONS.items())
+    n = seeds * len(PERTURBATIONS) * len(TRAIN_TASKS)
     table = Table(
         "Success rate (%) by visual condition, pooled over tasks and semantic perturbations",
         ("Condition", "Role", *E1_METHODS),
@@ -85,8 +129,13 @@ def e1(rng: np.random.Generator, flipped: bool, n: int = 350) -> Experiment:
         "E1",
         "Baselines by visual condition",
         (table,),
-        {"success": success, "id_conditions": ["viewpoint"], "conditions": list(CONDITIONS)},
-        (FIXTURE_NOTE, f"{n} rollouts per cell: 7 tasks x 5 instructions x 10 seeds."),
+        {
+            "success": success,
+            "id_conditions": ["viewpoint"],
+            "conditions": list(CONDITIONS),
+            "episodes": records,
+        },
+        (FIXTURE_NOTE, f"{n} rollouts per cell: 7 tasks x 5 instructions x {seeds} seeds."),
     )
 
 
@@ -94,16 +143,19 @@ def e2(rng: np.random.Generator, flipped: bool, n: int = 50) -> Experiment:
     base = np.linspace(0.7, 0.05, len(COMPOSE_TASKS))
     gain = (-0.08 if flipped else 0.15) * np.ones_like(base)
     rates = {"VLA": base, "VLA-SFT": base - 0.03, "RFT": np.clip(base + gain, 0, 1)}
-    success = {
-        m: {t: _cell(rng, float(p), n) for t, p in zip(COMPOSE_TASKS, r, strict=False)}
-        for m, r in rates.items()
+    drawn = {
+        t: _draw(rng, {(NAME[m], 0): float(r[i]) for m, r in rates.items()}, ("nominal", "nominal", t), n)
+        for i, t in enumerate(COMPOSE_TASKS)
     }
+    success = {m: {t: _rate([drawn[t][(NAME[m], 0)]]) for t in COMPOSE_TASKS} for m in rates}
     table = Table(
         "Compose tasks: success rate (%) per task",
         ("Method", *COMPOSE_TASKS),
         tuple((m, *(success[m][t] for t in COMPOSE_TASKS)) for m in rates),
     )
-    return Experiment("E2", "Novel task composition", (table,), {"success": success}, (FIXTURE_NOTE,))
+    records = [r for d in drawn.values() for r in d.values()]
+    series = {"success": success, "episodes": records}
+    return Experiment("E2", "Novel task composition", (table,), series, (FIXTURE_NOTE,))
 
 
 def e3(rng: np.random.Generator, flipped: bool, n: int = 300) -> Experiment:
@@ -114,11 +166,22 @@ def e3(rng: np.random.Generator, flipped: bool, n: int = 300) -> Experiment:
     }
     if flipped:
         curves = {"RFT": curves["VLA-SFT"], "VLA-SFT": {k: v + 0.06 for k, v in curves["RFT"].items()}}
+    where = {
+        "nominal": ("viewpoint", "nominal"),
+        "visual": ("nominal", "nominal"),
+        "semantic": ("viewpoint", "sood2"),
+    }
+    drawn = {
+        s: _draw(
+            rng,
+            {(NAME[m], k): p + off for m, c in curves.items() for k, p in c.items()},
+            (*where[s], "cube_sort"),
+            n,
+        )
+        for s, off in settings.items()
+    }
     scaling = {
-        m: {
-            s: [{"rollouts": k, **_cell(rng, p + off, n).__dict__} for k, p in c.items()]
-            for s, off in settings.items()
-        }
+        m: {s: [{"rollouts": k, **_rate([drawn[s][(NAME[m], k)]]).__dict__} for k in c] for s in settings}
         for m, c in curves.items()
     }
     rows = tuple(
@@ -131,7 +194,10 @@ def e3(rng: np.random.Generator, flipped: bool, n: int = 300) -> Experiment:
         ("Method", "Setting", "10", "30", "50"),
         rows,
     )
-    return Experiment("E3", "Data scaling", (table,), {"scaling": scaling}, (FIXTURE_NOTE,))
+    records = [r for d in drawn.values() for r in d.values()]
+    return Experiment(
+        "E3", "Data scaling", (table,), {"scaling": scaling, "episodes": records}, (FIXTURE_NOTE,)
+    )
 
 
 def e4(rng: np.random.Generator, flipped: bool, n: int = 2000) -> Experiment:
@@ -139,7 +205,21 @@ def e4(rng: np.random.Generator, flipped: bool, n: int = 2000) -> Experiment:
     succ = {"NR": 0.71, "RFT": 0.75, "CP": 0.76}
     if flipped:
         succ = {"NR": 0.76, "RFT": 0.73, "CP": 0.70}
-    success = {m: _cell(rng, p, n) for m, p in succ.items()}
+    combos = [(c, pert, t) for c in CONDITIONS for pert in PERTURBATIONS[:2] for t in TRAIN_TASKS[:5]]
+    rates = {("vla", 0): 0.70, **{(NAME[m], 0): p for m, p in succ.items()}}
+    drawn = [_draw(rng, rates, combo, n // len(combos)) for combo in combos]
+    success = {m: _rate([d[(NAME[m], 0)] for d in drawn]) for m in succ}
+    # Test examples: per combination a Δ̂ and per episode a score that tracks it; CP's q̂ steers the
+    # chosen share of harmful episodes (FPR 6 % at α = 0.1, or 24 % when flipped).
+    deltas = rng.normal(0.05, 0.2, 100)
+    scores = deltas[:, None] + rng.normal(0.0, 0.1, (100, 4))
+    harmful_scores = scores[deltas < 0].ravel()
+    q_hat = float(np.quantile(harmful_scores, 1 - (0.24 if flipped else 0.06)))
+    examples = [
+        {"combo": f"c{i}", "score": float(scores[i, j]), "delta_hat": float(deltas[i])}
+        for i in range(100)
+        for j in range(4)
+    ]
     # Confusion counts over 400 calibration-test episodes, shaped like the paper's Table "confusion".
     helpful, harmful = 228, 172
     rates = {"RFT": (0.70, 0.39), "CP": (0.68, 0.09 if not flipped else 0.24)}
@@ -203,7 +283,16 @@ def e4(rng: np.random.Generator, flipped: bool, n: int = 2000) -> Experiment:
             ),
         ),
     )
-    series = {"success": success, "fpr": fpr, "confusion": confusion, "alpha_sweep": sweep, "alpha": alpha}
+    series = {
+        "success": success,
+        "fpr": fpr,
+        "confusion": confusion,
+        "alpha_sweep": sweep,
+        "alpha": alpha,
+        "q_hat": q_hat,
+        "test_examples": examples,
+        "episodes": [r for d in drawn for r in d.values()],
+    }
     return Experiment("E4", "Refusal and conformal calibration", tables, series, (FIXTURE_NOTE,))
 
 
@@ -212,7 +301,9 @@ def e5(rng: np.random.Generator, flipped: bool, n: int = 2000) -> Experiment:
     if flipped:
         rates = {"open_loop": 0.75, "phrase": 0.74, "trajectory": 0.70}
     refusal = {"open_loop": 0.435, "phrase": 0.459, "trajectory": 0.434}
-    success = {k: _cell(rng, p, n) for k, p in rates.items()}
+    combos = [(c, "nominal", t) for c in CONDITIONS for t in TRAIN_TASKS[:5]]
+    drawn = [_draw(rng, {(k, 0): p for k, p in rates.items()}, combo, n // len(combos)) for combo in combos]
+    success = {k: _rate([d[(k, 0)] for d in drawn]) for k in rates}
     labels = {"open_loop": "OL (static rewrite)", "phrase": "Phrase (CL)", "trajectory": "Traj. (CL)"}
     table = Table(
         "Search ablations: success and refusal rate (%)",
@@ -221,7 +312,11 @@ def e5(rng: np.random.Generator, flipped: bool, n: int = 2000) -> Experiment:
         caption="OL: open loop; CL: closed loop.",
     )
     return Experiment(
-        "E5", "Search ablations", (table,), {"success": success, "refusal": refusal}, (FIXTURE_NOTE,)
+        "E5",
+        "Search ablations",
+        (table,),
+        {"success": success, "refusal": refusal, "episodes": [r for d in drawn for r in d.values()]},
+        (FIXTURE_NOTE,),
     )
 
 

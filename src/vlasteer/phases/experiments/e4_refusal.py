@@ -167,6 +167,7 @@ def experiment_e4(run: RunDir, res: Results) -> Experiment | None:
             "alpha_sweep": sweep_rows,
             "success_vs_fpr": curve,
             "alpha": threshold.alpha,
+            "q_hat": threshold.q_hat,
             "confusion": conf_series,
             "success": dict(success),
             "fpr": {name: cm["fpr"] for name, cm in conf_series.items()},

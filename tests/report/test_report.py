@@ -12,15 +12,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from claim_truth import expected
 
 import vlasteer.report.data as report_data
 from vlasteer import cli
 from vlasteer.errors import VlasteerError
 from vlasteer.report import build_report
+from vlasteer.report.claims import CONTRADICTED
 from vlasteer.report.claims import HELD
-from vlasteer.report.claims import NOT_HELD
 from vlasteer.report.claims import NOT_MEASURED
-from vlasteer.report.claims import Comparison
 from vlasteer.report.claims import evaluate_claims
 from vlasteer.report.fixture import EXPERIMENT_IDS
 from vlasteer.report.fixture import write_fixture
@@ -45,8 +45,6 @@ CLAIM_IDS = (
     "Q3-phrase",
     "Q3-length",
 )
-# Claims the "paper" fixture supports beyond one s.e. and the "flipped" fixture contradicts.
-FLIPPING = tuple(c for c in CLAIM_IDS if c != "Q1-id-vla-sft")
 
 
 @pytest.fixture(scope="module")
@@ -104,25 +102,35 @@ def test_claims_section_gives_every_claim_a_verdict(full_report):
     assert [c.id for c in report.claims] == list(CLAIM_IDS)
     stored = json.loads((run / "report" / "claims.json").read_text())
     assert [c["verdict"] for c in stored["claims"]] == [c.verdict for c in report.claims]
-    assert all(v == HELD for k, v in verdicts(report.claims).items() if k in FLIPPING)
+    # every verdict against the one computed independently from the stored episodes
+    assert verdicts(report.claims) == expected(load_experiments(run))
+    for claim in report.claims:  # the interval itself is shown, not only the verdict
+        assert "95 %" in claim.evidence, claim.id
+        if claim.interval is not None:
+            assert claim.interval.lo <= claim.interval.mean <= claim.interval.hi
+            assert stored["claims"][CLAIM_IDS.index(claim.id)]["interval"]["n"] == claim.interval.n
 
 
 def test_verdicts_flip_with_the_numbers(tmp_path):
     flipped = load_experiments(write_fixture(tmp_path / "flipped", variant="flipped", media=False))
-    for cid, verdict in verdicts(evaluate_claims(flipped)).items():
-        assert verdict == NOT_HELD, cid
+    got = verdicts(evaluate_claims(flipped))
+    assert got == expected(flipped)
+    assert set(got.values()) == {CONTRADICTED}  # the flipped fixture reverses every effect
 
 
 def test_one_number_flips_one_claim(tmp_path):
     run = write_fixture(tmp_path / "run", experiments=("E5",), media=False)
     before = verdicts(evaluate_claims(load_experiments(run)))
-    assert before["Q3-open-loop"] == HELD
+    assert before["Q3-open-loop"] == expected(load_experiments(run))["Q3-open-loop"] == HELD
     path = run / "metrics" / "E5.json"
     data = json.loads(path.read_text())
-    data["series"]["success"]["open_loop"]["mean"] = data["series"]["success"]["trajectory"]["mean"] + 0.05
+    # the static rewrite now succeeds on every seed, so the trajectory-level policy falls behind it
+    for r in data["series"]["episodes"]:
+        if r["arm"] == "open_loop":
+            r["success"] = [True] * len(r["success"])
     path.write_text(json.dumps(data))
     after = verdicts(evaluate_claims(load_experiments(run)))
-    assert after["Q3-open-loop"] == NOT_HELD
+    assert after["Q3-open-loop"] == expected(load_experiments(run))["Q3-open-loop"] == CONTRADICTED
     assert after["Q3-phrase"] == before["Q3-phrase"] == HELD
 
 
@@ -138,9 +146,10 @@ def test_missing_experiments_are_reported_as_not_run(tmp_path):
     assert "notrun-E1" not in text
     assert "notrun-E4" not in text
     got = verdicts(report.claims)
-    for cid in ("Q1-scaling", "Q1-compose", "Q3-open-loop", "Q3-phrase", "Q3-length"):
+    for cid in ("Q1-scaling", "Q1-compose", "Q3-open-loop", "Q3-phrase"):
         assert got[cid] == NOT_MEASURED
-    assert got["Q2-refusal"] == HELD
+    truth = expected(load_experiments(run))
+    assert {k: got[k] for k in truth} == truth
     assert "No rollout clips" in text
     assert "Not run in this run" in report.markdown.read_text()
 
@@ -153,21 +162,41 @@ def test_empty_run_directory_still_reports(tmp_path):
     assert report.plots == {}
 
 
-def test_tables_alone_give_the_same_verdicts(tmp_path):
-    """A stage that writes tables but no series still gets claim verdicts and plots."""
+def test_claims_need_the_episode_records_not_the_tables(tmp_path):
+    """Verdicts come only from the typed per-seed records: tables (display labels) are never parsed
+    back into numbers, so a run without records gets "not measured", and plots still draw."""
     run = write_fixture(tmp_path / "run", media=False)
-    with_series = verdicts(evaluate_claims(load_experiments(run)))
     for path in (run / "metrics").glob("E*.json"):
         data = json.loads(path.read_text())
         data["series"] = {}
         path.write_text(json.dumps(data))
-    stripped = load_experiments(run)
-    without = verdicts(evaluate_claims(stripped))
-    # The α sweep table keeps only mean ± s.e. (no per-split values): the same verdict, from the table rows.
-    assert without == {**with_series, "Q2-track": without["Q2-track"], "Q2-fpr": without["Q2-fpr"]}
-    assert without["Q2-fpr"] in (HELD, NOT_HELD)
+    assert set(verdicts(evaluate_claims(load_experiments(run))).values()) == {NOT_MEASURED}
     report = build_report(run, clips=0)
     assert {"E1", "E2", "E3", "E6", "E7"} <= set(report.plots)
+
+
+def test_a_record_with_unknown_or_missing_fields_is_an_error_naming_them(tmp_path):
+    from vlasteer.results import ResultsError
+
+    run = write_fixture(tmp_path / "run", experiments=("E2",), media=False)
+    path = run / "metrics" / "E2.json"
+    good = json.loads(path.read_text())
+    bad = json.loads(path.read_text())
+    bad["series"]["episodes"][0]["outcome"] = [1]
+    del bad["series"]["episodes"][0]["length"]
+    path.write_text(json.dumps(bad))
+    with pytest.raises(ResultsError, match=r"missing length; unknown outcome"):
+        load_experiments(run)
+    old = {k: v for k, v in good.items() if k != "version"}
+    path.write_text(json.dumps({**old, "extra": 1}))
+    with pytest.raises(ResultsError, match=r"missing version; unknown extra"):
+        load_experiments(run)
+    path.write_text(json.dumps({**good, "version": 1}))
+    with pytest.raises(ResultsError, match="schema version 1"):
+        load_experiments(run)
+    report = build_report(run, clips=0)  # the report names the unreadable file and goes on
+    assert "E2" in report.missing
+    assert "schema version 1" in report.html.read_text()
 
 
 def test_large_gifs_are_linked_not_inlined(tmp_path):
@@ -203,13 +232,6 @@ def test_cli_regenerates_and_errors_clearly(tmp_path, capsys):
     assert "report:" in capsys.readouterr().out
     assert cli.main(["report", "--run", str(tmp_path / "nowhere")]) == 2
     assert "does not exist" in capsys.readouterr().err
-
-
-def test_comparison_rule_uses_one_standard_error():
-    assert Comparison(Cell(0.60, 0.02, 100), Cell(0.55, 0.02, 100)).beats()  # +5 pp > 2.8 pp
-    assert not Comparison(Cell(0.57, 0.02, 100), Cell(0.55, 0.02, 100)).beats()  # +2 pp < 2.8 pp
-    assert Comparison(Cell(0.53, 0.02, 100), Cell(0.55, 0.02, 100)).at_least()
-    assert not Comparison(Cell(0.50, 0.02, 100), Cell(0.55, 0.02, 100)).at_least()
 
 
 def test_pooling_and_confusion_counts():
@@ -253,136 +275,6 @@ def test_report_does_not_rerun_anything(tmp_path):
     assert Path(run / "report" / "report.html").exists()
 
 
-def pipeline_shaped_run(root: Path) -> Path:
-    """Experiments laid out as ``vlasteer.phases.evaluate`` writes them: per-combination records in
-    ``series``, "(ID)"/"(OOD)" tags and an "all" row in the tables, the α sweep as SweepRow dicts."""
-    from vlasteer.results import Experiment
-    from vlasteer.results import Table
-
-    rng = np.random.default_rng(1)
-    conds = {"viewpoint": "viewpoint (ID)", "nominal": "nominal (OOD)", "distractors": "distractors (OOD)"}
-    rates = {"vla": 0.4, "sft": 0.45, "rft": 0.6, "cp": 0.62, "nr": 0.55}
-    records, counts = [], {}
-    for m, p in rates.items():
-        for c in conds:
-            for t in ("cube_sort", "cube_mug"):
-                k = int(rng.binomial(40, p))
-                records.append(
-                    {
-                        "method": m,
-                        "condition": c,
-                        "perturbation": "nominal",
-                        "task": t,
-                        "successes": k,
-                        "n": 40,
-                        "errors": 0,
-                    }
-                )
-                counts.setdefault((m, c), [0, 0])
-                counts[(m, c)][0] += k
-                counts[(m, c)][1] += 40
-    cols = ("condition", "VLA", "SFT", "RFT", "CP", "NR")
-    by_cond = tuple(
-        (label, *[Cell.success_rate(*counts[(m, c)]) for m in rates]) for c, label in conds.items()
-    )
-    everything = (
-        "all",
-        *[
-            Cell.success_rate(sum(counts[(m, c)][0] for c in conds), sum(counts[(m, c)][1] for c in conds))
-            for m in rates
-        ],
-    )
-    Experiment(
-        "E1",
-        "Success by visual condition for every method",
-        (Table("Success rate by condition", cols, (*by_cond, everything)),),
-        {"success": records},
-    ).save(root)
-    lengths = [
-        {"method": m, "condition": c, "lengths": list(rng.normal(100 if m == "vla" else 80, 10, 30))}
-        for m in ("vla", "sft", "rft")
-        for c in conds
-    ]
-    Experiment(
-        "E7",
-        "Mean length",
-        (
-            Table(
-                "Mean successful episode length (steps)",
-                ("condition", "VLA", "SFT", "RFT"),
-                (("all", Cell(90.0), Cell(80.0), Cell(70.0)),),
-                percent=False,
-            ),
-        ),
-        {"lengths": lengths},
-    ).save(root)
-    sweep = [
-        {
-            "alpha": a,
-            "fpr_mean": a * 0.9,
-            "fpr_se": 0.01,
-            "tpr_mean": 0.7,
-            "refusal_mean": 0.4,
-            "n_splits": 5,
-            "never_steers": 0,
-        }
-        for a in (0.05, 0.1, 0.2, 0.3, 0.4)
-    ]
-    curve = [
-        {"alpha": a, "q_hat": 0.1, "fpr": a, "tpr": 0.7, "refusal_rate": 0.4, "success": 0.6, "n": 240}
-        for a in (0.05, 0.1, 0.2)
-    ]
-    curve += [
-        {"alpha": None, "label": "NR", "fpr": 1.0, "success": 0.55, "n": 240},
-        {"alpha": None, "label": "VLA", "fpr": 0.0, "success": 0.4, "n": 240},
-    ]
-    success = tuple(
-        (m.upper(), Cell.success_rate(sum(counts[(m, c)][0] for c in conds), 240))
-        for m in ("nr", "rft", "cp")
-    )
-    confusion = (
-        ("NR", 0.5, 1.0, 1.0, 0.0, 0.0, 0.0, 120, 120),
-        ("RFT", 0.7, 0.8, 0.4, 0.6, 0.2, 0.4, 120, 120),
-        ("CP", 0.75, 0.6, 0.08, 0.92, 0.4, 0.6, 120, 120),
-    )
-    Experiment(
-        "E4",
-        "Refusal",
-        (
-            Table("Success rate (all evaluation combinations)", ("method", "success"), success),
-            Table(
-                "Confusion matrix on evaluation episodes",
-                ("gate", "accuracy", "TPR", "FPR", "TNR", "FNR", "refusal rate", "helpful", "harmful"),
-                confusion,
-            ),
-        ),
-        {"alpha_sweep": sweep, "success_vs_fpr": curve},
-    ).save(root)
-    return root
-
-
-def test_reads_the_pipeline_layout(tmp_path):
-    run = pipeline_shaped_run(tmp_path / "run")
-    report = build_report(run, clips=0)
-    got = {c.id: c for c in report.claims}
-    assert got["Q1-id-vla"].evidence.startswith("pooled over viewpoint:")
-    assert got["Q1-ood-vla"].evidence.startswith(
-        "pooled over nominal, distractors:"
-    )  # "all" is not a condition
-    assert got["Q1-ood-vla"].verdict == HELD  # 60% vs 40% on 160 episodes
-    assert got["Q1-ood-vla-sft"].verdict == NOT_MEASURED  # this run has no VLA-SFT
-    assert "no VLA-SFT column" in got["Q1-ood-vla-sft"].evidence
-    assert got["Q2-refusal"].verdict != NOT_MEASURED
-    assert got["Q2-fpr"].verdict == HELD  # 9% at α = 0.1
-    assert got["Q2-track"].verdict == HELD
-    assert got["Q3-length"].verdict == HELD  # 80 vs 100 steps, from the raw lengths
-    assert "viewpoint" in got["Q3-length"].evidence
-    assert "all" not in got["Q3-length"].evidence.split(":")[0]
-    assert {"E1", "E4", "E7"} <= set(report.plots)
-    grid = report_data.success_grid(load_experiments(run)["E1"])
-    assert grid.get("RFT", "viewpoint").n == 80  # records summed over tasks
-
-
 def test_an_unreadable_experiment_sinks_nothing(tmp_path):
     run = write_fixture(tmp_path / "run", experiments=("E1", "E4"), media=False)
     (run / "metrics" / "E4.json").write_text("{ not json")
@@ -407,29 +299,37 @@ def test_example_flag_writes_and_reports_a_labelled_fixture(tmp_path, capsys):
 
 
 def test_scaling_claim_compares_the_smallest_rft_with_the_largest_vla_sft():
-    """A run with sizes other than the paper's 10/30/50 (demo: 3, 10) still gets a verdict, on its own ends."""
+    """A run with sizes other than the paper's 10/30/50 (demo: 3, 10) still gets a verdict, on its own ends,
+    "at least" with a 5 pp margin: RFT@3 slightly below VLA-SFT@10 is held, far below is contradicted."""
+    from vlasteer.results import Episodes
     from vlasteer.results import Experiment
     from vlasteer.results import Table
 
-    def curve(means):
-        return {
-            setting: [
-                {"rollouts": k, "mean": m, "se": 0.02, "n": 100} for k, m in zip((3, 10), means, strict=True)
-            ]
-            for setting in ("nominal", "visual", "semantic")
-        }
+    rng = np.random.default_rng(3)
 
-    def claim(rft, sft):
-        exp = Experiment(
-            "E3",
-            "scaling",
-            tables=(Table("t", ("method",), ()),),
-            series={"scaling": {"RFT": curve(rft), "VLA-SFT": curve(sft)}},
-        )
-        return next(c for c in evaluate_claims({"E3": exp}) if c.id == "Q1-scaling")
+    def claim(rft3: float, sft10: float):
+        records = []
+        for setting in (("viewpoint", "nominal"), ("nominal", "nominal"), ("viewpoint", "sood2")):
+            u = rng.random(200)
+            seeds = tuple(range(200))
+            for arm, size, p in (
+                ("rft", 3, rft3),
+                ("rft", 10, 0.9),
+                ("vla_sft", 3, 0.2),
+                ("vla_sft", 10, sft10),
+            ):
+                records.append(
+                    Episodes(arm, *setting, "cube_sort", seeds, tuple(u < p), (100,) * 200, size=size)
+                )
+        exp = Experiment("E3", "scaling", tables=(Table("t", ("method",), ()),), series={"episodes": records})
+        got = next(c for c in evaluate_claims({"E3": exp}) if c.id == "Q1-scaling")
+        assert got.verdict == expected({"E3": exp})["Q1-scaling"]
+        return got
 
-    held = claim((0.60, 0.70), (0.30, 0.55))  # RFT@3 60 % against VLA-SFT@10 55 %
+    held = claim(0.53, 0.55)  # 2 pp short, inside the 5 pp margin
     assert held.verdict == HELD
     assert "RFT with 3 successful rollouts" in held.statement
     assert "VLA-SFT@10" in held.evidence
-    assert claim((0.40, 0.70), (0.30, 0.55)).verdict == NOT_HELD  # RFT@3 below VLA-SFT@10 by > 1 s.e.
+    assert "one-sided 95 %" in held.evidence
+    assert held.margin == pytest.approx(0.05)
+    assert claim(0.40, 0.55).verdict == CONTRADICTED  # 15 pp short
