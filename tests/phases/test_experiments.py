@@ -1,0 +1,212 @@
+"""The evaluate stage's experiment modules on tiny synthetic results: every number checked by hand.
+
+No model runs here: ``EpisodeResult``s are made up per (method, combination), as the executor would
+return them, and fed to the experiments' own writers, so the records the report reads are the ones
+evaluate writes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vlasteer.environment import EpisodeSpec
+from vlasteer.phases.experiments.e1_success import experiment_e1
+from vlasteer.phases.experiments.e2_compose import experiment_e2
+from vlasteer.phases.experiments.e7_length import experiment_e7
+from vlasteer.phases.presets import PRESETS
+from vlasteer.phases.rundir import RunDir
+from vlasteer.results import Cell
+from vlasteer.results import Episodes
+from vlasteer.results import load_experiments
+from vlasteer.rollouts.rollout import EpisodeResult
+
+METHODS = ("vla", "rft", "cp", "nr")
+
+
+def result(spec: EpisodeSpec, success: bool, length: int, error: str | None = None, **kw) -> EpisodeResult:
+    return EpisodeResult(
+        0, spec, spec.task, success, length, [spec.task], [1.0], [0.0], [1.0], error=error, **kw
+    )
+
+
+@pytest.fixture
+def run(tmp_path: Path) -> RunDir:
+    q = PRESETS["quick"]
+    return RunDir(dataclasses.replace(q, run=str(tmp_path / "run")))
+
+
+def fake_results(run: RunDir, seeds: int = 4) -> dict:
+    """Per (method, condition, perturbation, task): success on seed i iff (i + rank of method) is even,
+    length 50 + 10 i; the VLA's last episode of (nominal, nominal, cube_sort) is an infrastructure error."""
+    e, tasks = run.config.evaluate, run.config.exp.tasks
+    out = {}
+    for rank, m in enumerate(METHODS):
+        for cond in e.conditions:
+            for pert in e.perturbations:
+                for task in tasks:
+                    rs = []
+                    for i in range(seeds):
+                        spec = EpisodeSpec(task, cond, 100 + i, pert)
+                        err = (
+                            "server down"
+                            if (m, cond, pert, task, i) == ("vla", "nominal", "nominal", tasks[0], 3)
+                            else None
+                        )
+                        rs.append(result(spec, err is None and (i + rank) % 2 == 0, 50 + 10 * i, err))
+                    out[(m, cond, pert, task)] = rs
+    return out
+
+
+def test_e1_counts_and_records_every_episode_on_its_seed(run: RunDir) -> None:
+    res = fake_results(run)
+    exp = experiment_e1(run, res, list(METHODS), reused={("rft", "nominal", "nominal", "cube_sort"): 2})
+    e = run.config.evaluate
+    n_combos = len(e.perturbations) * len(run.config.exp.tasks)
+    by_cond = {row[0]: row for row in exp.tables[0].rows}
+    # RFT (rank 1) succeeds on seeds 1 and 3 of 4 everywhere: 2 per combination
+    rft = by_cond["nominal (OOD)"][1 + METHODS.index("rft")]
+    assert rft == Cell.success_rate(2 * n_combos, 4 * n_combos)
+    # the VLA's errored episode is left out of its rate, not counted as a failure
+    vla = by_cond["nominal (OOD)"][1]
+    assert vla.n == 4 * n_combos - 1
+    assert vla.mean == pytest.approx((2 * n_combos) / (4 * n_combos - 1))
+    assert by_cond["viewpoint (ID)"][0] == "viewpoint (ID)"
+    records = {(r.arm, r.combo): r for r in exp.series["episodes"]}
+    errored = records[("vla", ("nominal", "nominal", "cube_sort"))]
+    assert errored.seeds == (100, 101, 102)
+    assert errored.errors == 1
+    assert errored.success == (True, False, True)
+    assert errored.length == (50, 60, 70)
+    assert records[("rft", ("nominal", "nominal", "cube_sort"))].reused == 2
+    assert any("RFT 2 episodes" in n for n in exp.notes)
+
+
+def test_e1_records_survive_the_round_trip_typed(run: RunDir) -> None:
+    exp = experiment_e1(run, fake_results(run), list(METHODS))
+    exp.save(run.root)
+    back = load_experiments(run.root)["E1"]
+    assert back.series["episodes"] == exp.series["episodes"]
+    assert all(isinstance(r, Episodes) for r in back.series["episodes"])
+    raw = json.loads((run.root / "metrics" / "E1.json").read_text())
+    assert raw["version"] == 2
+
+
+def test_e2_pools_each_compose_task(run: RunDir) -> None:
+    e = run.config.evaluate
+    res = {}
+    for m, k in (("vla", 1), ("rft", 3)):
+        for t in e.compose_tasks:
+            specs = [EpisodeSpec(t, e.compose_condition, 7 + i, "nominal") for i in range(4)]
+            res[(m, e.compose_condition, "nominal", t)] = [result(s, i < k, 30) for i, s in enumerate(specs)]
+    exp = experiment_e2(run, res, ["vla", "rft"])
+    rows = {row[0]: row for row in exp.tables[0].rows}
+    assert exp.tables[0].columns == ("task", "VLA", "RFT")
+    assert rows["all"][2] == Cell.success_rate(3 * len(e.compose_tasks), 4 * len(e.compose_tasks))
+    assert {r.arm for r in exp.series["episodes"]} == {"vla", "rft"}
+
+
+def test_e7_averages_only_successful_lengths(run: RunDir) -> None:
+    exp = experiment_e7(run, fake_results(run), list(METHODS))
+    rows = {row[0]: row for row in exp.tables[0].rows}
+    # the VLA (rank 0) succeeds on seeds 0 and 2 (lengths 50, 70), except where seed 3 errored: same seeds
+    vla = rows["nominal (OOD)"][1]
+    lens = [50, 70] * (len(run.config.evaluate.perturbations) * len(run.config.exp.tasks))
+    assert vla.mean == pytest.approx(np.mean(lens))
+    assert vla.se == pytest.approx(np.std(lens, ddof=1) / math.sqrt(len(lens)))
+    assert vla.n == len(lens)
+
+
+def test_refused_episodes_are_copied_from_the_vlas_and_counted(run: RunDir) -> None:
+    """A gated method's refused episode is the VLA's of the same seed: written into the method's store job
+    with gate False, ψ from the NR episode and meta.reused_from, and counted; steered ones are left to run."""
+    from vlasteer.calibration import Threshold
+    from vlasteer.phases.evaluate import _prefill_refused
+    from vlasteer.phases.evaluate import _reused_counts
+    from vlasteer.rollouts.executor import Job
+    from vlasteer.rollouts.language_sources import TaskInstruction
+
+    specs = [EpisodeSpec("cube_sort", "nominal", 100 + i, "nominal") for i in range(4)]
+    vla = [result(s, i % 2 == 0, 40 + i) for i, s in enumerate(specs)]
+    vla[3] = result(specs[3], False, 0, "server down")  # no VLA episode: nothing to copy, it runs
+    nr = [result(s, True, 30, gate=True, psi=p) for s, p in zip(specs, (-0.5, 0.2, -0.1, -0.3), strict=True)]
+    job = Job(
+        name="eval/rft/nominal/nominal/cube_sort",
+        env=TaskInstruction,
+        vla=TaskInstruction,
+        source=TaskInstruction,
+        specs=tuple(specs),
+        meta={"stage": "evaluate", "method": "rft"},
+    )
+    written = _prefill_refused(run, job, Threshold.fixed(0.0), vla, nr)
+    assert written == 2  # seeds 100 and 102: ψ < 0 and a VLA episode to copy; 101 steers, 103 errored
+    run.store.flush()
+    rows = {r["seed"]: r for r in run.store.episodes(job.name).to_dict("records")}
+    assert set(rows) == {100, 102}
+    for seed, i in ((100, 0), (102, 2)):
+        assert rows[seed]["success"] == vla[i].success
+        assert rows[seed]["length"] == vla[i].length
+        assert rows[seed]["gate"] is not None
+        assert not rows[seed]["gate"]
+        assert json.loads(rows[seed]["meta"])["reused_from"] == "eval/vla/nominal/nominal/cube_sort"
+    assert rows[100]["psi"] == pytest.approx(-0.5)
+    assert _reused_counts(run, [job]) == {job.name: 2}
+    assert _prefill_refused(run, job, Threshold.fixed(0.0), vla, nr) == 0  # a rerun writes nothing twice
+
+
+def test_e8_reads_the_shipped_benchmark_results_not_the_source_tree(run: RunDir) -> None:
+    from vlasteer.phases.experiments.e8_search import BENCH_RESULTS
+    from vlasteer.phases.experiments.e8_search import experiment_e8
+
+    exp = experiment_e8(run)
+    titles = [t.title for t in exp.tables]
+    assert any(t.startswith("Synthetic bandits") for t in titles)
+    assert any(t.startswith("Tabletop searches") for t in titles)
+    docs = Path(__file__).resolve().parents[2] / "docs" / "results"
+    for name in ("search_efficiency.json", "search_efficiency_tabletop.json"):
+        # the package copy is what an installed vlasteer reads; it must match what the bench wrote
+        assert json.loads((BENCH_RESULTS / name).read_text()) == json.loads((docs / name).read_text()), name
+
+
+def test_no_import_cycles_in_the_package() -> None:
+    """Every import, module-level or inside a function, between vlasteer modules forms no cycle."""
+    import ast
+
+    root = Path(__file__).resolve().parents[2] / "src" / "vlasteer"
+    mods = {}
+    for p in root.rglob("*.py"):
+        parts = p.relative_to(root.parent).with_suffix("").parts
+        mods[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = p
+    graph = {}
+    for name, p in mods.items():
+        deps = set()
+        for node in ast.walk(ast.parse(p.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module:
+                for a in node.names:
+                    full = f"{node.module}.{a.name}"
+                    deps.add(full if full in mods else node.module)
+            elif isinstance(node, ast.Import):
+                deps.update(a.name for a in node.names)
+        graph[name] = {d for d in deps if d in mods and d != name}
+    # depth-first search for a back edge
+    state: dict[str, int] = {}
+    cycles = []
+
+    def visit(v: str, path: list[str]) -> None:
+        state[v] = 1
+        for w in sorted(graph[v]):
+            if state.get(w) == 1:
+                cycles.append([*path[path.index(w) :], w] if w in path else [v, w])
+            elif w not in state:
+                visit(w, [*path, w])
+        state[v] = 2
+
+    for v in sorted(graph):
+        if v not in state:
+            visit(v, [v])
+    assert not cycles, cycles
