@@ -333,3 +333,25 @@ def test_scaling_claim_compares_the_smallest_rft_with_the_largest_vla_sft():
     assert "one-sided 95 %" in held.evidence
     assert held.margin == pytest.approx(0.05)
     assert claim(0.40, 0.55).verdict == CONTRADICTED  # 15 pp short
+
+
+def test_summary_prints_every_claim_with_its_interval_preset_and_seed_block(tmp_path, capsys):
+    import dataclasses
+
+    from vlasteer.config import write_json
+    from vlasteer.phases.presets import PRESETS
+
+    run = write_fixture(tmp_path / "run", media=False)
+    write_json(run / "config.json", dataclasses.replace(PRESETS["quick"], run=str(run), progress=False))
+    assert cli.main(["report", "--run", str(run), "--summary"]) == 0
+    out = capsys.readouterr().out
+    assert not (run / "report").exists()  # --summary writes nothing
+    claims = evaluate_claims(load_experiments(run))
+    lines = [line for line in out.splitlines() if line.startswith("- ")]
+    assert len(lines) == len(CLAIM_IDS)
+    for line, claim in zip(lines, claims, strict=True):
+        assert line == f"- {claim.id} [{claim.verdict}] {claim.statement} {claim.evidence}"
+    assert "preset: quick; seed block: evaluation" in out
+    assert f"claims: {sum(c.verdict == HELD for c in claims)} held" in out
+    assert cli.main(["report", "--run", str(run), "--summary"]) == 0
+    assert capsys.readouterr().out == out  # the same text every time: quotable verbatim

@@ -2,6 +2,7 @@
 
     vlasteer report --run runs/demo            # -> runs/demo/report/report.html, report.md, *.png
     vlasteer report --run runs/example --example   # write a synthetic fixture run first, then report it
+    vlasteer report --run runs/demo --summary  # print the findings block (claims, intervals, verdicts) only
 
 Reads ``<run>/metrics/E*.json`` (``vlasteer.results.Experiment``), ``<run>/store`` (frames of stored
 episodes, for base-vs-steered GIFs), ``<run>/report/media/*.gif`` (clips stages wrote) and
@@ -122,6 +123,9 @@ class ReportConfig:
     """Base-vs-steered GIFs to build from the episode store (0: none)."""
     max_inline_mb: float = 2.0
     """GIFs larger than this are linked from the HTML instead of inlined."""
+    summary: bool = False
+    """Print the findings block (every claim with its interval and verdict, the preset and seed block) to
+    stdout and write nothing: the text the README quotes."""
 
     def __post_init__(self) -> None:
         if self.clips < 0:
@@ -600,6 +604,17 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         write_fixture(cfg.run, variant=cfg.example_variant)
         print(f"wrote a synthetic fixture run (made-up numbers) to {cfg.run}", file=sys.stderr)
+    if cfg.summary:
+        from vlasteer.report.summary import findings
+
+        if not Path(cfg.run).is_dir():
+            raise VlasteerError(
+                f"run directory {cfg.run} does not exist. Pass the --run DIR of a finished run."
+            )
+        exps, _ = _load(Path(cfg.run))
+        ids = [e for e in EXPERIMENTS if e in exps] + [e for e in exps if e not in EXPERIMENTS]
+        print(findings(cfg.run, evaluate_claims(exps), ids), end="")
+        return 0
     report = build_report(cfg.run, cfg.out, clips=cfg.clips, max_inline_mb=cfg.max_inline_mb)
     if report.missing:
         print(

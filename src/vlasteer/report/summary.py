@@ -1,0 +1,76 @@
+"""``vlasteer report --run DIR --summary``: the findings block, every claim with its interval and verdict.
+
+The block is plain text made only from the run's stored results (no time stamps), so the README can
+quote it verbatim and a reader can regenerate it: the run's preset and seed block first, then one
+line per claim in the report's order.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Sequence
+from pathlib import Path
+
+from vlasteer.report.claims import VERDICTS
+from vlasteer.report.claims import Claim
+
+IGNORED = ("run", "progress", "executor", "workers", "device")
+"""Snapshot fields that say where and how a run ran, not what it measured: ignored when naming its preset."""
+
+
+def preset_of(run_dir: Path) -> str:
+    """The run's preset: as a final run recorded it (``RUN/final.json``), else the preset whose config
+    equals ``RUN/config.json`` apart from where it ran, else "custom"."""
+    final = run_dir / "final.json"
+    if final.is_file():
+        try:
+            name = json.loads(final.read_text()).get("preset")
+        except (OSError, ValueError):
+            name = None
+        if name:
+            return str(name)
+    if not (run_dir / "config.json").is_file():
+        return "unknown (no config.json)"
+    from vlasteer.phases.presets import PRESETS
+    from vlasteer.phases.presets import load_snapshot
+
+    try:
+        snapshot = load_snapshot(run_dir / "config.json")
+    except Exception as err:  # an unreadable snapshot must not sink the findings
+        return f"unknown (config.json: {err})"
+
+    def what(cfg) -> dict:
+        data = dataclasses.asdict(cfg)
+        return {k: v for k, v in data.items() if k not in IGNORED}
+
+    mine = what(snapshot)
+    for name, preset in PRESETS.items():
+        if what(preset) == mine:
+            return name
+    return "custom (config.json matches no preset)"
+
+
+def seed_block_of(run_dir: Path) -> str:
+    """``seed_block`` of ``RUN/config.json``; a snapshot without one ran on the evaluation block."""
+    try:
+        data = json.loads((run_dir / "config.json").read_text())
+    except (OSError, ValueError):
+        return "unknown (no readable config.json)"
+    return str(data.get("seed_block", "evaluation"))
+
+
+def findings(run_dir: str | Path, claims: Sequence[Claim], experiments: Sequence[str]) -> str:
+    """The findings block of ``run_dir`` for ``claims`` (``evaluate_claims`` of its experiments)."""
+    run_dir = Path(run_dir)
+    counts = {v: sum(c.verdict == v for c in claims) for v in VERDICTS}
+    lines = [
+        f"Findings of run {run_dir.name} (`vlasteer report --run {run_dir} --summary`)",
+        f"preset: {preset_of(run_dir)}; seed block: {seed_block_of(run_dir)}; "
+        f"experiments: {', '.join(experiments) or 'none'}",
+        "claims: " + ", ".join(f"{counts[v]} {v}" for v in VERDICTS),
+        "",
+    ]
+    for c in claims:
+        lines.append(f"- {c.id} [{c.verdict}] {c.statement} {c.evidence}")
+    return "\n".join(lines) + "\n"
