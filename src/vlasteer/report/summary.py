@@ -71,6 +71,10 @@ def findings(run_dir: str | Path, claims: Sequence[Claim], experiments: Sequence
         "claims: " + ", ".join(f"{counts[v]} {v}" for v in VERDICTS),
         "",
     ]
+    if (run_dir / "FIXTURE").exists():
+        lines.insert(
+            1, "SYNTHETIC FIXTURE: made-up numbers that exercise the report; nothing here is a measurement."
+        )
     for c in claims:
         lines.append(f"- {c.id} [{c.verdict}] {c.statement} {c.evidence}")
     return "\n".join(lines) + "\n"
