@@ -105,13 +105,11 @@ def expected(exps, scaling_margin=0.05, fpr_margin=0.05):
         lo, hi = normal(f, Z1)
         out["Q2-fpr"] = three(lo, hi, fpr_margin, greater=False)
         pts = sorted(e4.series["alpha_sweep"], key=lambda p: p["alpha"])
-        means = [float(np.mean(p["fprs"])) for p in pts]
-        ses = [float(np.std(p["fprs"], ddof=1) / math.sqrt(len(p["fprs"]))) for p in pts]
+        means = [p["fpr_mean"] for p in pts]
         rising = all(b > a for a, b in itertools.pairwise(means))  # ρ = 1 when strictly rising
-        above = any(m - Z2 * s > p["alpha"] + fpr_margin for m, s, p in zip(means, ses, pts, strict=True))
-        unsure = any(m + Z2 * s >= p["alpha"] + fpr_margin for m, s, p in zip(means, ses, pts, strict=True))
+        above = any(p["fpr_mean"] > p["alpha"] + p["fpr_margin"] for p in pts)
         assert rising or above, "claim_truth handles only sweeps that rise strictly or cross the bound"
-        out["Q2-track"] = "contradicted" if above else "not resolved" if unsure else "held"
+        out["Q2-track"] = "contradicted" if above else "held"
     e5 = exps.get("E5")
     if e5 is not None:
         recs = e5.series.get("episodes", [])

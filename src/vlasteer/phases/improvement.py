@@ -87,21 +87,37 @@ def paired_delta(
     results = run.run_jobs(jobs)
     out = []
     for k, (cond, pert, task) in enumerate(combos):
-        steered = [r for r in results[2 * k] if r.ok]
-        base = [r for r in results[2 * k + 1] if r.ok]
-        p_s = float(np.mean([r.success for r in steered])) if steered else float("nan")
-        p_b = float(np.mean([r.success for r in base])) if base else float("nan")
+        est = delta_hat(results[2 * k], results[2 * k + 1])
         out.append(
             {
                 "condition": cond,
                 "perturbation": pert,
                 "task": task,
-                "steered_success": p_s,
-                "base_success": p_b,
-                "delta_hat": p_s - p_b,
-                "n": len(steered),
-                "n_base": len(base),
-                "seeds": [int(r.spec.seed) for r in steered],
+                "steered_success": est["steered_success"],
+                "base_success": est["base_success"],
+                "delta_hat": est["delta_hat"],
+                "n": est["n"],
+                "n_base": est["n_base"],
+                "seeds": [int(r.spec.seed) for r in results[2 * k] if r.ok],
             }
         )
     return out
+
+
+def delta_hat(steered: Sequence, base: Sequence) -> dict:
+    """The one Δ̂ estimator: success rate of the steered rollouts minus that of independent base rollouts.
+
+    Errored rollouts are left out of their arm; an arm with none left gives NaN. D_cal, fit-head's π^RFT
+    labels and E4's test labels all use it, with the label Y = 1{Δ̂ ≥ 0} (a tie counts as helpful).
+    """
+    s = [r for r in steered if r.ok]
+    b = [r for r in base if r.ok]
+    p_s = float(np.mean([r.success for r in s])) if s else float("nan")
+    p_b = float(np.mean([r.success for r in b])) if b else float("nan")
+    return {
+        "steered_success": p_s,
+        "base_success": p_b,
+        "delta_hat": p_s - p_b,
+        "n": len(s),
+        "n_base": len(b),
+    }

@@ -254,35 +254,32 @@ def _spearman(x: list[float], y: list[float]) -> float:
 
 def q2_tracks_alpha(exps: Mapping[str, Experiment]) -> Claim:
     statement = "Empirical FPR tracks the target α across the sweep (the reliability diagram)."
-    z = 1.959963984540054
     rule = (
-        f"per α, FPR ± {z:.2f} s.e. over splits against α + δ (δ = {100 * FPR_MARGIN:g} pp): held if FPR rises "
-        "with α (Spearman ρ ≥ 0.8) and every upper end is below α + δ; contradicted if ρ < 0.5 or some lower "
-        "end is above α + δ; else not resolved"
+        "α sweep split by combination; per α the FPR against α + its one-sided 95 % binomial margin over the "
+        "harmful combinations (vlasteer.stats.calibration): contradicted if ρ < 0.5 or some FPR is above "
+        "α + margin (more than a correct gate shows on that many combinations), held if FPR rises with α "
+        "(Spearman ρ ≥ 0.8) and none is above, else not resolved"
     )
     exp = exps.get("E4")
-    points = [p for p in data.alpha_sweep(exp) if math.isfinite(p.fpr_mean)]
+    points = [p for p in data.alpha_sweep(exp) if math.isfinite(p.fpr_mean) and math.isfinite(p.fpr_margin)]
     if len(points) < 3:
-        why = _absent(exps, "E4", "α sweep with at least 3 levels")
+        why = _absent(exps, "E4", "grouped α sweep with at least 3 levels")
         return _not_measured("Q2-track", "Q2", statement, why, rule, ("E4",))
     rho = _spearman([p.alpha for p in points], [p.fpr_mean for p in points])
-
-    def se(p) -> float:
-        return p.fpr_se if math.isfinite(p.fpr_se) else 0.0
-
-    above = [p for p in points if p.fpr_mean - z * se(p) > p.alpha + FPR_MARGIN]
-    unsure = [p for p in points if p.fpr_mean + z * se(p) >= p.alpha + FPR_MARGIN]
+    above = [p for p in points if p.fpr_mean > p.alpha + p.fpr_margin]
     if rho < 0.5 or above:
         decided = CONTRADICTED
-    elif rho >= 0.8 and not unsure:
+    elif rho >= 0.8:
         decided = HELD
     else:
         decided = NOT_RESOLVED
-    text = ", ".join(f"α={p.alpha:.2f}: {100 * p.fpr_mean:.1f} ± {100 * z * se(p):.1f}%" for p in points)
-    evidence = f"Spearman ρ = {rho:.2f}; FPR ± the 95 % half-width over splits: {text}"
+    text = ", ".join(
+        f"α={p.alpha:.2f}: {pct(p.fpr_mean)} (α + margin {pct(p.alpha + p.fpr_margin)})" for p in points
+    )
+    evidence = f"Spearman ρ = {rho:.2f}; FPR against the one-sided 95 % bound α + margin: {text}"
     if above:
-        evidence += "; above α + δ at α = " + ", ".join(f"{p.alpha:.2f}" for p in above)
-    return Claim("Q2-track", "Q2", statement, decided, evidence, rule, ("E4",), margin=FPR_MARGIN)
+        evidence += "; above it at α = " + ", ".join(f"{p.alpha:.2f}" for p in above)
+    return Claim("Q2-track", "Q2", statement, decided, evidence, rule, ("E4",))
 
 
 VARIANT_NAMES = {

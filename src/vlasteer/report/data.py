@@ -462,6 +462,8 @@ class SweepPoint:
     """Standard deviation over splits (the paper's band)."""
     fpr_se: float
     n_splits: int
+    fpr_margin: float = math.nan
+    """One-sided binomial margin of the FPR over harmful combinations (grouped sweep); NaN if not stored."""
 
 
 def alpha_sweep(exp: Experiment | None) -> list[SweepPoint]:
@@ -497,7 +499,9 @@ def alpha_sweep(exp: Experiment | None) -> list[SweepPoint]:
                 se = sd / math.sqrt(k) if k > 0 and not math.isfinite(se) else se
             else:
                 sd = se * math.sqrt(k) if k > 0 else math.nan
-        points.append(SweepPoint(float(r["alpha"]), float(mean), sd, se, k))
+        margin = r.get("fpr_margin")
+        margin = float(margin) if isinstance(margin, (int, float)) else math.nan
+        points.append(SweepPoint(float(r["alpha"]), float(mean), sd, se, k, margin))
     return sorted(points, key=lambda p: p.alpha)
 
 

@@ -26,6 +26,7 @@ from vlasteer.results import Cell
 from vlasteer.results import Episodes
 from vlasteer.results import Experiment
 from vlasteer.results import Table
+from vlasteer.stats.calibration import fpr_margin
 
 EXPERIMENT_IDS = ("E1", "E2", "E3", "E4", "E5", "E6", "E7", "E8")
 VARIANTS = ("paper", "flipped")
@@ -228,7 +229,7 @@ def e4(rng: np.random.Generator, flipped: bool, n: int = 2000) -> Experiment:
         tp = int(rng.binomial(helpful, tpr))
         fp = int(rng.binomial(harmful, fpr))
         confusion[m] = {"tp": tp, "fn": helpful - tp, "fp": fp, "tn": harmful - fp}
-    sweep = []
+    sweep = []  # laid out as vlasteer.stats.calibration.GroupedSweepRow, as evaluate writes it
     for a in np.arange(0.05, 0.401, 0.05):
         level = a * (1.9 if flipped else 0.92)
         fprs = np.clip(rng.normal(level, 0.02 + 0.05 * a, size=5), 0, 1)
@@ -236,10 +237,14 @@ def e4(rng: np.random.Generator, flipped: bool, n: int = 2000) -> Experiment:
             {
                 "alpha": round(float(a), 2),
                 "fpr_mean": float(fprs.mean()),
-                "fpr_se": float(fprs.std(ddof=1) / math.sqrt(5)),
-                "fprs": fprs.tolist(),
+                "fpr_sd": float(fprs.std(ddof=1)),
+                "fpr_min": float(fprs.min()),
+                "fpr_max": float(fprs.max()),
+                "fpr_margin": fpr_margin(float(a), 22.0, 22.0),
                 "tpr_mean": float(min(1.0, 0.45 + 1.2 * a)),
                 "refusal_mean": float(max(0.0, 0.75 - a)),
+                "m_test_groups": 22.0,
+                "m_cal_groups": 22.0,
                 "n_splits": 5,
                 "never_steers": 0,
             }
@@ -275,10 +280,17 @@ def e4(rng: np.random.Generator, flipped: bool, n: int = 2000) -> Experiment:
             tuple(conf_rows),
         ),
         Table(
-            "α sweep over 5 random calibration/test splits",
-            ("Target α", "Empirical FPR", "TPR", "Refusal rate"),
+            "α sweep over 5 calibration/test splits by combination",
+            ("Target α", "Empirical FPR", "FPR sd", "margin", "TPR", "Refusal rate"),
             tuple(
-                (f"{r['alpha']:.2f}", Cell(r["fpr_mean"], r["fpr_se"], 5), r["tpr_mean"], r["refusal_mean"])
+                (
+                    f"{r['alpha']:.2f}",
+                    r["fpr_mean"],
+                    r["fpr_sd"],
+                    r["fpr_margin"],
+                    r["tpr_mean"],
+                    r["refusal_mean"],
+                )
                 for r in sweep
             ),
         ),
