@@ -163,8 +163,8 @@ def test_empty_run_directory_still_reports(tmp_path):
 
 
 def test_claims_need_the_episode_records_not_the_tables(tmp_path):
-    """Verdicts come only from the typed per-seed records: tables (display labels) are never parsed
-    back into numbers, so a run without records gets "not measured", and plots still draw."""
+    """Verdicts and plots come only from the typed series: tables (display labels) are never parsed
+    back into numbers, so a run without them gets "not measured" and no plots, and its tables still show."""
     run = write_fixture(tmp_path / "run", media=False)
     for path in (run / "metrics").glob("E*.json"):
         data = json.loads(path.read_text())
@@ -172,7 +172,10 @@ def test_claims_need_the_episode_records_not_the_tables(tmp_path):
         path.write_text(json.dumps(data))
     assert set(verdicts(evaluate_claims(load_experiments(run))).values()) == {NOT_MEASURED}
     report = build_report(run, clips=0)
-    assert {"E1", "E2", "E3", "E6", "E7"} <= set(report.plots)
+    assert report.plots == {}
+    text = report.html.read_text()
+    for exp in load_experiments(run).values():
+        assert all(t.title in text for t in exp.tables)
 
 
 def test_a_record_with_unknown_or_missing_fields_is_an_error_naming_them(tmp_path):
@@ -234,20 +237,25 @@ def test_cli_regenerates_and_errors_clearly(tmp_path, capsys):
     assert "does not exist" in capsys.readouterr().err
 
 
-def test_pooling_and_confusion_counts():
-    pooled = report_data.pool([Cell.success_rate(30, 100), Cell.success_rate(90, 100)])
-    direct = Cell.success_rate(120, 200)
-    assert pooled.mean == pytest.approx(direct.mean)
-    assert pooled.n == 200
-    assert pooled.se < direct.se  # stratified pooling removes the between-cell spread
-    rates = report_data.confusion_rates({"tp": 7, "fn": 3, "fp": 1, "tn": 9})
+def test_views_read_names_exactly_and_reject_unknown_ones():
+    """No alias tables: a series names methods by vlasteer.methods' names or labels, or it is an error."""
+    from vlasteer.calibration import Confusion
+    from vlasteer.results import Episodes
+    from vlasteer.results import Experiment
+    from vlasteer.results import ResultsError
+
+    rates = report_data.confusion_rates(Confusion(tp=7, fp=1, tn=9, fn=3).to_dict())
     assert rates["tpr"] == pytest.approx(0.7)
     assert rates["fpr"] == pytest.approx(0.1)
     assert rates["refusal_rate"] == pytest.approx(12 / 20)
-    assert rates["accuracy"] == pytest.approx(0.8)
-    assert report_data.match("π^VLA-SFT (BC)", report_data.METHODS) == "VLA-SFT"
-    assert report_data.match("VLA", report_data.METHODS) == "VLA"
-    assert report_data.match("viewpoint", report_data.METHODS) is None
+    ok = Episodes("vla_sft", "nominal", "nominal", "cube_sort", (1, 2), (True, False), (5, 6))
+    grid = report_data.success_grid(Experiment("E1", "E1", series={"episodes": [ok]}))
+    assert grid.get("VLA-SFT", "nominal") == Cell.success_rate(1, 2)
+    bad = Episodes("pi_vla_sft", "nominal", "nominal", "cube_sort", (1,), (True,), (5,))
+    with pytest.raises(ResultsError, match="pi_vla_sft"):
+        report_data.success_grid(Experiment("E1", "E1", series={"episodes": [bad]}))
+    with pytest.raises(ResultsError, match="'π\\^RFT'"):
+        report_data.confusion(Experiment("E4", "E4", series={"confusion": {"π^RFT": {"fpr": 0.1}}}))
 
 
 def test_fixture_rejects_unknown_names(tmp_path):

@@ -20,8 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
+from vlasteer.calibration import Confusion
 from vlasteer.errors import ConfigError
 from vlasteer.methods import METHODS
+from vlasteer.methods import label
 from vlasteer.results import Cell
 from vlasteer.results import Episodes
 from vlasteer.results import Experiment
@@ -88,6 +90,22 @@ def _draw(
     return out
 
 
+def _success_records(records: Sequence[Episodes]) -> list[dict]:
+    """The per-combination success records evaluate writes beside the episodes (``series["success"]``)."""
+    return [
+        {
+            "method": r.arm,
+            "condition": r.condition,
+            "perturbation": r.perturbation,
+            "task": r.task,
+            "successes": sum(r.success),
+            "n": len(r.seeds),
+            "errors": r.errors,
+        }
+        for r in records
+    ]
+
+
 def _rate(records: Sequence[Episodes]) -> Cell:
     return Cell.success_rate(sum(sum(r.success) for r in records), sum(len(r.seeds) for r in records))
 
@@ -130,12 +148,7 @@ def e1(rng: np.random.Generator, flipped: bool, seeds: int = 10) -> Experiment:
         "E1",
         "Baselines by visual condition",
         (table,),
-        {
-            "success": success,
-            "id_conditions": ["viewpoint"],
-            "conditions": list(CONDITIONS),
-            "episodes": records,
-        },
+        {"success": _success_records(records), "id_conditions": ["viewpoint"], "episodes": records},
         (FIXTURE_NOTE, f"{n} rollouts per cell: 7 tasks x 5 instructions x {seeds} seeds."),
     )
 
@@ -155,7 +168,7 @@ def e2(rng: np.random.Generator, flipped: bool, n: int = 50) -> Experiment:
         tuple((m, *(success[m][t] for t in COMPOSE_TASKS)) for m in rates),
     )
     records = [r for d in drawn.values() for r in d.values()]
-    series = {"success": success, "episodes": records}
+    series = {"success": _success_records(records), "episodes": records}
     return Experiment("E2", "Novel task composition", (table,), series, (FIXTURE_NOTE,))
 
 
@@ -228,7 +241,8 @@ def e4(rng: np.random.Generator, flipped: bool, n: int = 2000) -> Experiment:
     for m, (tpr, fpr) in rates.items():
         tp = int(rng.binomial(helpful, tpr))
         fp = int(rng.binomial(harmful, fpr))
-        confusion[m] = {"tp": tp, "fn": helpful - tp, "fp": fp, "tn": harmful - fp}
+        c = Confusion(tp=tp, fp=fp, tn=harmful - fp, fn=helpful - tp)
+        confusion[m] = c.to_dict()
     sweep = []  # laid out as vlasteer.stats.calibration.GroupedSweepRow, as evaluate writes it
     for a in np.arange(0.05, 0.401, 0.05):
         level = a * (1.9 if flipped else 0.92)
@@ -250,23 +264,8 @@ def e4(rng: np.random.Generator, flipped: bool, n: int = 2000) -> Experiment:
             }
         )
 
-    def rate(c: dict[str, int], num: str, den: Sequence[str]) -> float:
-        return c[num] / sum(c[k] for k in den)
-
-    conf_rows = []
-    for m, c in confusion.items():
-        total = sum(c.values())
-        conf_rows.append(
-            (
-                m,
-                (c["tp"] + c["tn"]) / total,
-                rate(c, "tp", ("tp", "fn")),
-                rate(c, "fp", ("fp", "tn")),
-                rate(c, "tn", ("fp", "tn")),
-                rate(c, "fn", ("tp", "fn")),
-                (c["tn"] + c["fn"]) / total,
-            )
-        )
+    keys = ("accuracy", "tpr", "fpr", "tnr", "fnr", "refusal_rate")
+    conf_rows = [(m, *(c[k] for k in keys)) for m, c in confusion.items()]
     fpr = {"NR": 1.0, **{m: r[3] for m, r in zip(confusion, conf_rows, strict=False)}}
     tables = (
         Table(
@@ -365,21 +364,22 @@ def e6(rng: np.random.Generator) -> Experiment:
 
 
 def e7(rng: np.random.Generator, flipped: bool) -> Experiment:
-    methods = ("VLA", "SFT", "RFT")
-    length: dict[str, dict[str, Cell]] = {m: {} for m in methods}
-    for i, task in enumerate(TRAIN_TASKS[:4]):
+    methods = ("vla", "sft", "rft")
+    records, length = [], {label(m): {} for m in methods}
+    for i, cond in enumerate(CONDITIONS):
         base = 140.0 + 15 * i
-        means = {"VLA": base, "SFT": base * 0.93, "RFT": base * (1.08 if flipped else 0.85)}
+        means = {"vla": base, "sft": base * 0.93, "rft": base * (1.08 if flipped else 0.85)}
         for m in methods:
-            x = rng.normal(means[m], 20.0, size=40)
-            length[m][task] = Cell(float(x.mean()), float(x.std(ddof=1) / math.sqrt(40)), 40)
+            x = np.round(rng.normal(means[m], 20.0, size=40)).astype(int)
+            records.append({"method": m, "condition": cond, "lengths": x.tolist()})
+            length[label(m)][cond] = Cell(float(x.mean()), float(x.std(ddof=1) / math.sqrt(40)), 40)
     table = Table(
         "Mean length of successful trajectories (control steps), nominal instruction",
-        ("Task", *methods),
-        tuple((t, *(length[m][t] for m in methods)) for t in length["VLA"]),
+        ("Condition", *length),
+        tuple((c, *(length[m][c] for m in length)) for c in CONDITIONS),
         percent=False,
     )
-    return Experiment("E7", "Successful trajectory length", (table,), {"length": length}, (FIXTURE_NOTE,))
+    return Experiment("E7", "Successful trajectory length", (table,), {"lengths": records}, (FIXTURE_NOTE,))
 
 
 def e8(rng: np.random.Generator) -> Experiment:
@@ -428,7 +428,7 @@ def e8(rng: np.random.Generator) -> Experiment:
         ),
         percent=False,
     )
-    return Experiment("E8", "Search efficiency", (table,), {"points": points}, (FIXTURE_NOTE,))
+    return Experiment("E8", "Search efficiency", (table,), {"synthetic": points}, (FIXTURE_NOTE,))
 
 
 def _frames(rng: np.random.Generator, steps: int, success: bool, size: int = 64) -> np.ndarray:
