@@ -43,6 +43,7 @@ def experiment_e4(run: RunDir, res: Results) -> Experiment | None:
     from vlasteer.calibration import conformal_threshold
     from vlasteer.calibration import confusion
     from vlasteer.calibration import load_threshold
+    from vlasteer.stats.calibration import ALPHAS
     from vlasteer.stats.calibration import grouped_alpha_sweep
     from vlasteer.stats.calibration import harmful_count
     from vlasteer.stats.calibration import leave_one_condition_out
@@ -106,7 +107,12 @@ def experiment_e4(run: RunDir, res: Results) -> Experiment | None:
     all_deltas = np.concatenate([cal_deltas, deltas])
     groups = [f"{r['condition']}/{r['perturbation']}/{r['task']}" for r in cal] + [r["combo"] for r in rows]
     conditions = [r["condition"] for r in cal] + [r["condition"] for r in rows]
-    sweep = grouped_alpha_sweep(all_scores, all_deltas, groups, n_splits=e.sweep_splits, seed=run.config.seed)
+    # a split by combination needs two combinations; a smaller run (one LIBERO smoke episode) has no sweep
+    sweep = (
+        grouped_alpha_sweep(all_scores, all_deltas, groups, n_splits=e.sweep_splits, seed=run.config.seed)
+        if len(set(groups)) >= 2
+        else []
+    )
     sweep_rows = [dataclasses.asdict(s) for s in sweep]
     held_out = (
         leave_one_condition_out(all_scores, all_deltas, conditions, threshold.alpha, groups=groups)
@@ -120,7 +126,7 @@ def experiment_e4(run: RunDir, res: Results) -> Experiment | None:
     # success against FPR: q̂_α from the whole D_cal, applied to the evaluation episodes; a steered episode
     # is the NR episode and a refused one the VLA episode of the same seed (identical specs and noise)
     curve = []
-    for alpha in [s.alpha for s in sweep]:
+    for alpha in ALPHAS:  # the sweep's levels
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", CalibrationWarning)
             t = conformal_threshold(cal_scores, cal_deltas, alpha)
