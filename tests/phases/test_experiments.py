@@ -210,3 +210,59 @@ def test_no_import_cycles_in_the_package() -> None:
         if v not in state:
             visit(v, [v])
     assert not cycles, cycles
+
+
+def test_e4_labels_with_d_cal_s_estimator_and_counts_by_combination(run: RunDir, monkeypatch) -> None:
+    """E4 on made-up episodes and scores: each test label is NR's success minus independent base episodes'
+    (the D_cal estimator), confusion counts and the effective m are those computed here by hand."""
+    from vlasteer.calibration import conformal_threshold
+    from vlasteer.config import write_json
+    from vlasteer.phases.experiments import e4_refusal
+
+    res = fake_results(run)
+    main = [k[1:] for k in res if k[0] == "vla"]
+    # base episodes: succeed on the first seed only, so Δ̂ = NR rate − 1/4 (NR, rank 3, wins on seeds 1, 3)
+    base = {c: [result(EpisodeSpec(c[2], c[0], 900 + i, c[1]), i == 0, 40) for i in range(4)] for c in main}
+    monkeypatch.setattr(e4_refusal, "base_rollouts", lambda run, combos: {c: base[c] for c in combos})
+    score = {100: -0.4, 101: 0.3, 102: 0.1, 103: 0.8}  # ψ(o_0) by seed
+    monkeypatch.setattr(e4_refusal, "psi", lambda run, specs: np.array([score[s.seed] for s in specs]))
+    rng = np.random.default_rng(0)
+    cal = [
+        {
+            "condition": c,
+            "perturbation": p,
+            "task": t,
+            "seed": i,
+            "delta_hat": d,
+            "score": d + 0.05 * rng.normal(),
+        }
+        for c, p, t, d in (
+            ("distractors", "sood1", "cube_sort", -0.5),
+            ("distractors", "sood1", "marker_block", 0.25),
+            ("viewpoint", "sood2", "cube_sort", -0.25),
+            ("viewpoint", "sood2", "marker_block", 0.5),
+        )
+        for i in range(5)
+    ]
+    write_json(run.path("datasets", "D_cal.json"), {"rows": cal})
+    threshold = conformal_threshold([r["score"] for r in cal], [r["delta_hat"] for r in cal], 0.4)
+    threshold.save(run.threshold_path)
+    exp = e4_refusal.experiment_e4(run, res)
+    examples = exp.series["test_examples"]
+    # NR succeeds on seeds 101 and 103 (2 of 4), base on one of 4: Δ̂ = 0.25 for every combination, except
+    # where an errored VLA episode drops that seed's example (the label itself uses every NR episode)
+    assert {r["delta_hat"] for r in examples} == {0.25}
+    assert len(examples) == 4 * len(main) - 1
+    # ψ ≥ 0 steers seeds 101-103 and refuses 100; every example is helpful (Δ̂ ≥ 0); the dropped one is a 103
+    cm = exp.series["confusion"]["RFT"]
+    assert (cm["tp"], cm["fn"], cm["fp"], cm["tn"]) == (3 * len(main) - 1, len(main), 0, 0)
+    assert exp.series["q_hat"] == threshold.q_hat
+    harmful = exp.series["harmful"]
+    assert (harmful["D_cal"]["m"], harmful["D_cal"]["m_eff"], harmful["D_cal"]["n_groups"]) == (10, 2, 4)
+    assert harmful["test"]["m"] == 0
+    sweep = exp.series["alpha_sweep"]
+    assert [r["alpha"] for r in sweep] == [0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4]
+    assert all("fpr_margin" in r and "m_test_groups" in r for r in sweep)
+    held_out = {r["condition"] for r in exp.series["leave_one_condition_out"]}
+    assert held_out == {"distractors", "viewpoint", "nominal"}
+    assert any("tie counts as helpful in both" in n for n in exp.notes)
