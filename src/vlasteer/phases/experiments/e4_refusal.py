@@ -186,59 +186,72 @@ def experiment_e4(run: RunDir, res: Results) -> Experiment | None:
     return Experiment(
         "E4",
         "Refusal: NR, RFT and CP; confusion matrix; α sweep",
-        tables=(
-            Table("Success rate (all evaluation combinations)", ("method", "success"), success),
-            Table("Steering rate (episodes the gate steered)", ("method", "steered"), steer_rate),
-            Table(
-                "Confusion matrix on evaluation episodes",
-                ("gate", "accuracy", "TPR", "FPR", "TNR", "FNR", "refusal rate", "helpful", "harmful"),
-                tuple(conf_rows),
-            ),
-            Table(
-                "α sweep by combination: empirical FPR against target α",
-                (
-                    "alpha",
-                    "FPR mean",
-                    "FPR sd",
-                    "margin",
-                    "TPR mean",
-                    "refusal",
-                    "harmful test combos",
-                    "never steers",
+        tables=tuple(
+            t
+            for t in (
+                Table("Success rate (all evaluation combinations)", ("method", "success"), success),
+                Table("Steering rate (episodes the gate steered)", ("method", "steered"), steer_rate),
+                Table(
+                    "Confusion matrix on evaluation episodes",
+                    ("gate", "accuracy", "TPR", "FPR", "TNR", "FNR", "refusal rate", "helpful", "harmful"),
+                    tuple(conf_rows),
                 ),
-                tuple(
+                Table(
+                    "α sweep by combination: empirical FPR against target α",
                     (
-                        s.alpha,
-                        s.fpr_mean,
-                        s.fpr_sd,
-                        s.fpr_margin,
-                        s.tpr_mean,
-                        s.refusal_mean,
-                        s.m_test_groups,
-                        s.never_steers,
-                    )
-                    for s in sweep
+                        "alpha",
+                        "FPR mean",
+                        "FPR sd",
+                        "margin",
+                        "TPR mean",
+                        "refusal",
+                        "harmful test combos",
+                        "never steers",
+                    ),
+                    tuple(
+                        (
+                            s.alpha,
+                            s.fpr_mean,
+                            s.fpr_sd,
+                            s.fpr_margin,
+                            s.tpr_mean,
+                            s.refusal_mean,
+                            s.m_test_groups,
+                            s.never_steers,
+                        )
+                        for s in sweep
+                    ),
+                    percent=False,
                 ),
-                percent=False,
-            ),
-            Table(
-                f"Leave one condition out at α = {threshold.alpha:g}: calibrated on the others, tested on it",
-                ("held-out condition", "q̂", "FPR", "margin", "TPR", "refusal", "harmful combos", "examples"),
-                tuple(
+                Table(
+                    f"Leave one condition out at α = {threshold.alpha:g}: calibrated on the others, tested on it",
                     (
-                        h.condition,
-                        h.q_hat,
-                        h.fpr,
-                        h.fpr_margin,
-                        h.tpr,
-                        h.refusal_rate,
-                        h.m_test_groups,
-                        h.n_test,
-                    )
-                    for h in held_out
+                        "held-out condition",
+                        "q̂",
+                        "FPR",
+                        "margin",
+                        "TPR",
+                        "refusal",
+                        "harmful combos",
+                        "examples",
+                    ),
+                    tuple(
+                        (
+                            h.condition,
+                            h.q_hat,
+                            h.fpr,
+                            h.fpr_margin,
+                            h.tpr,
+                            h.refusal_rate,
+                            h.m_test_groups,
+                            h.n_test,
+                        )
+                        for h in held_out
+                    ),
+                    percent=False,
                 ),
-                percent=False,
-            ),
+            )
+            if t.rows  # a run with one combination or one condition has no sweep or hold-out rows
         ),
         series={
             "alpha_sweep": sweep_rows,
