@@ -18,6 +18,7 @@ the effect and the verdict reverses.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from collections.abc import Mapping
@@ -197,7 +198,7 @@ def q1_scaling(exps: Mapping[str, Experiment]) -> Claim:
         margin=SCALING_MARGIN,
     )
     rule = f"A = RFT@{lo_k}, B = VLA-SFT@{hi_k} (the smallest and largest sizes run); " + claim.rule
-    return Claim(**{**claim.__dict__, "rule": rule})
+    return dataclasses.replace(claim, rule=rule)
 
 
 def q2_refusal(exps: Mapping[str, Experiment], a: str, b: str, statement: str, cid: str) -> Claim:
@@ -314,7 +315,7 @@ def q3_ablation(exps: Mapping[str, Experiment], rival: str, statement: str, cid:
         refused = data.ablation_refusal(exp)
         if "trajectory" in refused and rival in refused:
             extra = f"; refusal {pct(refused['trajectory'].mean)} vs {pct(refused[rival].mean)}"
-            claim = Claim(**{**claim.__dict__, "evidence": claim.evidence + extra})
+            claim = dataclasses.replace(claim, evidence=claim.evidence + extra)
     return claim
 
 
@@ -340,7 +341,7 @@ def q3_length(exps: Mapping[str, Experiment]) -> Claim:
         unit="steps",
     )
     rule = "lengths paired on the seeds where both RFT and the VLA succeeded; " + BEATS_RULE
-    return Claim(**{**claim.__dict__, "rule": rule})
+    return dataclasses.replace(claim, rule=rule)
 
 
 CLAIMS: tuple[Callable[[Mapping[str, Experiment]], Claim], ...] = (
