@@ -137,9 +137,13 @@ def rollouts(run: RunDir, reuse: bool = True) -> tuple[dict[tuple[str, str, str,
         )
         for m, combo, n in jobs_plan
     ]
-    methods = {m for m, _, _ in jobs_plan}
-    reuse = reuse and {"vla", "nr"} <= methods
-    gated = [k for k, (m, _, _) in enumerate(jobs_plan) if reuse and m in GATED]
+    planned = {(m, combo) for m, combo, _ in jobs_plan}
+    # a gated job reuses only where the same combination has VLA and NR episodes (not Compose, without NR)
+    gated = [
+        k
+        for k, (m, combo, _) in enumerate(jobs_plan)
+        if reuse and m in GATED and {("vla", combo), ("nr", combo)} <= planned
+    ]
     first_pass = [k for k in range(len(jobs)) if k not in set(gated)]
     results: list[list[Any] | None] = [None] * len(jobs)
     for k, rs in zip(first_pass, run.run_jobs([jobs[k] for k in first_pass]), strict=True):
