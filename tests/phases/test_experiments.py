@@ -266,3 +266,64 @@ def test_e4_labels_with_d_cal_s_estimator_and_counts_by_combination(run: RunDir,
     held_out = {r["condition"] for r in exp.series["leave_one_condition_out"]}
     assert held_out == {"distractors", "viewpoint", "nominal"}
     assert any("tie counts as helpful in both" in n for n in exp.notes)
+
+
+def test_rollouts_reuse_refusals_in_main_combinations_and_run_compose_as_before(
+    run: RunDir, monkeypatch
+) -> None:
+    """The stage plan: non-gated methods first, then RFT/CP with their refused episodes copied from the VLA's
+    (where the combination has NR episodes to read ψ from); Compose, which has no NR, runs RFT/CP whole."""
+    from vlasteer.calibration import Threshold
+    from vlasteer.phases import evaluate as ev
+    from vlasteer.rollouts.language_sources import TaskInstruction
+
+    cfg = dataclasses.replace(
+        run.config,
+        evaluate=dataclasses.replace(
+            run.config.evaluate, methods=("vla", "rft", "cp", "nr"), compose_methods=("vla", "rft")
+        ),
+    )
+    run = RunDir(cfg)
+    psi_of = {i: (-1.0 if i % 2 else 1.0) for i in range(run.config.evaluate.rollouts)}  # odd seeds refused
+    first = ev.stage_seed("evaluate", cfg.seed)
+    calls = []
+
+    def fake_run_jobs(jobs):
+        calls.append([j.name for j in jobs])
+        done = run.store.done_keys()
+        from vlasteer.rollouts.store import episode_key
+
+        out = []
+        for j in jobs:
+            rs = []
+            for s in j.specs:
+                if episode_key(j.name, s) in done:  # stored (a copy): read back as the store would
+                    rs.append(next(r for r in run.store.results(j.name) if r.spec == s))
+                    continue
+                method = j.meta["method"]
+                steered = method in ("nr", "rft", "cp")
+                rs.append(
+                    result(
+                        s, bool(s.seed % 3), 40, gate=True if steered else None, psi=psi_of[s.seed - first]
+                    )
+                )
+            out.append(rs)
+        return out
+
+    monkeypatch.setattr(RunDir, "run_jobs", lambda self, jobs: fake_run_jobs(jobs))
+    monkeypatch.setattr(ev, "source_factory", lambda run, m: TaskInstruction)
+    monkeypatch.setattr(ev, "gate_threshold", lambda run, m: Threshold.fixed(0.0))
+    res, reused = ev.rollouts(run)
+    assert len(calls) == 2
+    assert not any(n.startswith(("eval/rft/", "eval/cp/")) for n in calls[0] if "cube_sort_swap" not in n)
+    main, compose = ev.combos(run)
+    n_refused = sum(1 for i in psi_of if psi_of[i] < 0)
+    for combo in main:
+        for m in ("rft", "cp"):
+            assert reused[(m, *combo)] == n_refused
+            for r in res[(m, *combo)]:
+                assert (r.gate is False) == (psi_of[r.spec.seed - first] < 0)
+    for combo in compose:
+        assert reused[("rft", *combo)] == 0
+        assert all(r.gate for r in res[("rft", *combo)])  # run whole, no copies
+    assert sum(reused.values()) == 2 * len(main) * n_refused
