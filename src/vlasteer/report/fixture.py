@@ -14,15 +14,22 @@ the reference for the ``series`` layout described in ``docs/report.md``.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
+from vlasteer.calibration import Confusion
 from vlasteer.errors import ConfigError
+from vlasteer.methods import METHODS
+from vlasteer.methods import label
+from vlasteer.report.fixture_media import write_media
 from vlasteer.results import Cell
+from vlasteer.results import Episodes
 from vlasteer.results import Experiment
 from vlasteer.results import Table
+from vlasteer.stats.calibration import fpr_margin
 
 EXPERIMENT_IDS = ("E1", "E2", "E3", "E4", "E5", "E6", "E7", "E8")
 VARIANTS = ("paper", "flipped")
@@ -56,25 +63,72 @@ _E1_RATES = {
 }
 
 
-def _cell(rng: np.random.Generator, p: float, n: int) -> Cell:
-    return Cell.success_rate(int(rng.binomial(n, min(max(p, 0.0), 1.0))), n)
+def _draw(
+    rng: np.random.Generator,
+    rates: Mapping[tuple[str, int], float],
+    combo: tuple[str, str, str],
+    n: int,
+    lengths: Mapping[str, float] | None = None,
+) -> dict[tuple[str, int], Episodes]:
+    """Episodes of every (arm, size) in ``rates`` on n shared seeds of one combination.
 
-
-def _swap(rates: dict[str, float], a: str, b: str) -> dict[str, float]:
-    out = dict(rates)
-    out[a], out[b] = rates[b], rates[a]
+    Seed i draws one uniform shared by every arm and succeeds where it falls below the arm's rate
+    (common random numbers), which is how shared seeds correlate real methods' outcomes. Lengths: a
+    per-seed base length times the arm's factor in ``lengths`` (1 when absent).
+    """
+    u = rng.random(n)
+    base = np.clip(rng.normal(150.0, 25.0, n), 40, 400)
+    seeds = tuple(range(1000, 1000 + n))
+    out = {}
+    for (arm, size), p in rates.items():
+        factor = (lengths or {}).get(arm, 1.0)
+        steps = np.round(base * factor + rng.normal(0.0, 4.0, n)).astype(int)
+        out[(arm, size)] = Episodes(arm, *combo, seeds, tuple(u < p), tuple(steps), size=size)
     return out
 
 
-def e1(rng: np.random.Generator, flipped: bool, n: int = 350) -> Experiment:
+def _success_records(records: Sequence[Episodes]) -> list[dict]:
+    """The per-combination success records evaluate writes beside the episodes (``series["success"]``)."""
+    return [
+        {
+            "method": r.arm,
+            "condition": r.condition,
+            "perturbation": r.perturbation,
+            "task": r.task,
+            "successes": sum(r.success),
+            "n": len(r.seeds),
+            "errors": r.errors,
+        }
+        for r in records
+    ]
+
+
+def _rate(records: Sequence[Episodes]) -> Cell:
+    return Cell.success_rate(sum(sum(r.success) for r in records), sum(len(r.seeds) for r in records))
+
+
+NAME = {v: k for k, v in METHODS.items()}
+PERTURBATIONS = ("nominal", "sood1", "sood2", "sood3", "sood4")
+
+
+def e1(rng: np.random.Generator, flipped: bool, seeds: int = 10) -> Experiment:
     success: dict[str, dict[str, Cell]] = {m: {} for m in E1_METHODS}
+    records: list[Episodes] = []
+    factor = {"sft": 0.93, "rft": 1.08 if flipped else 0.85, "cp": 1.05 if flipped else 0.88}
     for cond, rates in _E1_RATES.items():
         by_method = dict(zip(E1_METHODS, rates, strict=False))
         if flipped:  # steering now hurts: RFT and CP trade places with VLA
             by_method = {**by_method, "RFT": rates[0] - 0.08, "CP": rates[0] - 0.05, "VLA": rates[4]}
+        drawn = [
+            _draw(rng, {(NAME[m], 0): p for m, p in by_method.items()}, (cond, pert, task), seeds, factor)
+            for pert in PERTURBATIONS
+            for task in TRAIN_TASKS
+        ]
         for m in E1_METHODS:
-            success[m][cond] = _cell(rng, by_method[m], n)
+            success[m][cond] = _rate([d[(NAME[m], 0)] for d in drawn])
+        records += [r for d in drawn for r in d.values()]
     rows = tuple((c, role, *(success[m][c] for m in E1_METHODS)) for c, role in CONDITIONS.items())
+    n = seeds * len(PERTURBATIONS) * len(TRAIN_TASKS)
     table = Table(
         "Success rate (%) by visual condition, pooled over tasks and semantic perturbations",
         ("Condition", "Role", *E1_METHODS),
@@ -85,8 +139,8 @@ def e1(rng: np.random.Generator, flipped: bool, n: int = 350) -> Experiment:
         "E1",
         "Baselines by visual condition",
         (table,),
-        {"success": success, "id_conditions": ["viewpoint"], "conditions": list(CONDITIONS)},
-        (FIXTURE_NOTE, f"{n} rollouts per cell: 7 tasks x 5 instructions x 10 seeds."),
+        {"success": _success_records(records), "id_conditions": ["viewpoint"], "episodes": records},
+        (FIXTURE_NOTE, f"{n} rollouts per cell: 7 tasks x 5 instructions x {seeds} seeds."),
     )
 
 
@@ -94,16 +148,19 @@ def e2(rng: np.random.Generator, flipped: bool, n: int = 50) -> Experiment:
     base = np.linspace(0.7, 0.05, len(COMPOSE_TASKS))
     gain = (-0.08 if flipped else 0.15) * np.ones_like(base)
     rates = {"VLA": base, "VLA-SFT": base - 0.03, "RFT": np.clip(base + gain, 0, 1)}
-    success = {
-        m: {t: _cell(rng, float(p), n) for t, p in zip(COMPOSE_TASKS, r, strict=False)}
-        for m, r in rates.items()
+    drawn = {
+        t: _draw(rng, {(NAME[m], 0): float(r[i]) for m, r in rates.items()}, ("nominal", "nominal", t), n)
+        for i, t in enumerate(COMPOSE_TASKS)
     }
+    success = {m: {t: _rate([drawn[t][(NAME[m], 0)]]) for t in COMPOSE_TASKS} for m in rates}
     table = Table(
         "Compose tasks: success rate (%) per task",
         ("Method", *COMPOSE_TASKS),
         tuple((m, *(success[m][t] for t in COMPOSE_TASKS)) for m in rates),
     )
-    return Experiment("E2", "Novel task composition", (table,), {"success": success}, (FIXTURE_NOTE,))
+    records = [r for d in drawn.values() for r in d.values()]
+    series = {"success": _success_records(records), "episodes": records}
+    return Experiment("E2", "Novel task composition", (table,), series, (FIXTURE_NOTE,))
 
 
 def e3(rng: np.random.Generator, flipped: bool, n: int = 300) -> Experiment:
@@ -114,11 +171,22 @@ def e3(rng: np.random.Generator, flipped: bool, n: int = 300) -> Experiment:
     }
     if flipped:
         curves = {"RFT": curves["VLA-SFT"], "VLA-SFT": {k: v + 0.06 for k, v in curves["RFT"].items()}}
+    where = {
+        "nominal": ("viewpoint", "nominal"),
+        "visual": ("nominal", "nominal"),
+        "semantic": ("viewpoint", "sood2"),
+    }
+    drawn = {
+        s: _draw(
+            rng,
+            {(NAME[m], k): p + off for m, c in curves.items() for k, p in c.items()},
+            (*where[s], "cube_sort"),
+            n,
+        )
+        for s, off in settings.items()
+    }
     scaling = {
-        m: {
-            s: [{"rollouts": k, **_cell(rng, p + off, n).__dict__} for k, p in c.items()]
-            for s, off in settings.items()
-        }
+        m: {s: [{"rollouts": k, **_rate([drawn[s][(NAME[m], k)]]).__dict__} for k in c] for s in settings}
         for m, c in curves.items()
     }
     rows = tuple(
@@ -131,7 +199,10 @@ def e3(rng: np.random.Generator, flipped: bool, n: int = 300) -> Experiment:
         ("Method", "Setting", "10", "30", "50"),
         rows,
     )
-    return Experiment("E3", "Data scaling", (table,), {"scaling": scaling}, (FIXTURE_NOTE,))
+    records = [r for d in drawn.values() for r in d.values()]
+    return Experiment(
+        "E3", "Data scaling", (table,), {"scaling": scaling, "episodes": records}, (FIXTURE_NOTE,)
+    )
 
 
 def e4(rng: np.random.Generator, flipped: bool, n: int = 2000) -> Experiment:
@@ -139,7 +210,21 @@ def e4(rng: np.random.Generator, flipped: bool, n: int = 2000) -> Experiment:
     succ = {"NR": 0.71, "RFT": 0.75, "CP": 0.76}
     if flipped:
         succ = {"NR": 0.76, "RFT": 0.73, "CP": 0.70}
-    success = {m: _cell(rng, p, n) for m, p in succ.items()}
+    combos = [(c, pert, t) for c in CONDITIONS for pert in PERTURBATIONS[:2] for t in TRAIN_TASKS[:5]]
+    rates = {("vla", 0): 0.70, **{(NAME[m], 0): p for m, p in succ.items()}}
+    drawn = [_draw(rng, rates, combo, n // len(combos)) for combo in combos]
+    success = {m: _rate([d[(NAME[m], 0)] for d in drawn]) for m in succ}
+    # Test examples: per combination a Δ̂ and per episode a score that tracks it; CP's q̂ steers the
+    # chosen share of harmful episodes (FPR 6 % at α = 0.1, or 24 % when flipped).
+    deltas = rng.normal(0.05, 0.2, 100)
+    scores = deltas[:, None] + rng.normal(0.0, 0.1, (100, 4))
+    harmful_scores = scores[deltas < 0].ravel()
+    q_hat = float(np.quantile(harmful_scores, 1 - (0.24 if flipped else 0.06)))
+    examples = [
+        {"combo": f"c{i}", "score": float(scores[i, j]), "delta_hat": float(deltas[i])}
+        for i in range(100)
+        for j in range(4)
+    ]
     # Confusion counts over 400 calibration-test episodes, shaped like the paper's Table "confusion".
     helpful, harmful = 228, 172
     rates = {"RFT": (0.70, 0.39), "CP": (0.68, 0.09 if not flipped else 0.24)}
@@ -147,8 +232,9 @@ def e4(rng: np.random.Generator, flipped: bool, n: int = 2000) -> Experiment:
     for m, (tpr, fpr) in rates.items():
         tp = int(rng.binomial(helpful, tpr))
         fp = int(rng.binomial(harmful, fpr))
-        confusion[m] = {"tp": tp, "fn": helpful - tp, "fp": fp, "tn": harmful - fp}
-    sweep = []
+        c = Confusion(tp=tp, fp=fp, tn=harmful - fp, fn=helpful - tp)
+        confusion[m] = c.to_dict()
+    sweep = []  # laid out as vlasteer.stats.calibration.GroupedSweepRow, as evaluate writes it
     for a in np.arange(0.05, 0.401, 0.05):
         level = a * (1.9 if flipped else 0.92)
         fprs = np.clip(rng.normal(level, 0.02 + 0.05 * a, size=5), 0, 1)
@@ -156,32 +242,21 @@ def e4(rng: np.random.Generator, flipped: bool, n: int = 2000) -> Experiment:
             {
                 "alpha": round(float(a), 2),
                 "fpr_mean": float(fprs.mean()),
-                "fpr_se": float(fprs.std(ddof=1) / math.sqrt(5)),
-                "fprs": fprs.tolist(),
+                "fpr_sd": float(fprs.std(ddof=1)),
+                "fpr_min": float(fprs.min()),
+                "fpr_max": float(fprs.max()),
+                "fpr_margin": fpr_margin(float(a), 22.0, 22.0),
                 "tpr_mean": float(min(1.0, 0.45 + 1.2 * a)),
                 "refusal_mean": float(max(0.0, 0.75 - a)),
+                "m_test_groups": 22.0,
+                "m_cal_groups": 22.0,
                 "n_splits": 5,
                 "never_steers": 0,
             }
         )
 
-    def rate(c: dict[str, int], num: str, den: Sequence[str]) -> float:
-        return c[num] / sum(c[k] for k in den)
-
-    conf_rows = []
-    for m, c in confusion.items():
-        total = sum(c.values())
-        conf_rows.append(
-            (
-                m,
-                (c["tp"] + c["tn"]) / total,
-                rate(c, "tp", ("tp", "fn")),
-                rate(c, "fp", ("fp", "tn")),
-                rate(c, "tn", ("fp", "tn")),
-                rate(c, "fn", ("tp", "fn")),
-                (c["tn"] + c["fn"]) / total,
-            )
-        )
+    keys = ("accuracy", "tpr", "fpr", "tnr", "fnr", "refusal_rate")
+    conf_rows = [(m, *(c[k] for k in keys)) for m, c in confusion.items()]
     fpr = {"NR": 1.0, **{m: r[3] for m, r in zip(confusion, conf_rows, strict=False)}}
     tables = (
         Table(
@@ -195,15 +270,31 @@ def e4(rng: np.random.Generator, flipped: bool, n: int = 2000) -> Experiment:
             tuple(conf_rows),
         ),
         Table(
-            "α sweep over 5 random calibration/test splits",
-            ("Target α", "Empirical FPR", "TPR", "Refusal rate"),
+            "α sweep over 5 calibration/test splits by combination",
+            ("Target α", "Empirical FPR", "FPR sd", "margin", "TPR", "Refusal rate"),
             tuple(
-                (f"{r['alpha']:.2f}", Cell(r["fpr_mean"], r["fpr_se"], 5), r["tpr_mean"], r["refusal_mean"])
+                (
+                    f"{r['alpha']:.2f}",
+                    r["fpr_mean"],
+                    r["fpr_sd"],
+                    r["fpr_margin"],
+                    r["tpr_mean"],
+                    r["refusal_mean"],
+                )
                 for r in sweep
             ),
         ),
     )
-    series = {"success": success, "fpr": fpr, "confusion": confusion, "alpha_sweep": sweep, "alpha": alpha}
+    series = {
+        "success": success,
+        "fpr": fpr,
+        "confusion": confusion,
+        "alpha_sweep": sweep,
+        "alpha": alpha,
+        "q_hat": q_hat,
+        "test_examples": examples,
+        "episodes": [r for d in drawn for r in d.values()],
+    }
     return Experiment("E4", "Refusal and conformal calibration", tables, series, (FIXTURE_NOTE,))
 
 
@@ -212,7 +303,9 @@ def e5(rng: np.random.Generator, flipped: bool, n: int = 2000) -> Experiment:
     if flipped:
         rates = {"open_loop": 0.75, "phrase": 0.74, "trajectory": 0.70}
     refusal = {"open_loop": 0.435, "phrase": 0.459, "trajectory": 0.434}
-    success = {k: _cell(rng, p, n) for k, p in rates.items()}
+    combos = [(c, "nominal", t) for c in CONDITIONS for t in TRAIN_TASKS[:5]]
+    drawn = [_draw(rng, {(k, 0): p for k, p in rates.items()}, combo, n // len(combos)) for combo in combos]
+    success = {k: _rate([d[(k, 0)] for d in drawn]) for k in rates}
     labels = {"open_loop": "OL (static rewrite)", "phrase": "Phrase (CL)", "trajectory": "Traj. (CL)"}
     table = Table(
         "Search ablations: success and refusal rate (%)",
@@ -221,7 +314,11 @@ def e5(rng: np.random.Generator, flipped: bool, n: int = 2000) -> Experiment:
         caption="OL: open loop; CL: closed loop.",
     )
     return Experiment(
-        "E5", "Search ablations", (table,), {"success": success, "refusal": refusal}, (FIXTURE_NOTE,)
+        "E5",
+        "Search ablations",
+        (table,),
+        {"success": success, "refusal": refusal, "episodes": [r for d in drawn for r in d.values()]},
+        (FIXTURE_NOTE,),
     )
 
 
@@ -258,21 +355,22 @@ def e6(rng: np.random.Generator) -> Experiment:
 
 
 def e7(rng: np.random.Generator, flipped: bool) -> Experiment:
-    methods = ("VLA", "SFT", "RFT")
-    length: dict[str, dict[str, Cell]] = {m: {} for m in methods}
-    for i, task in enumerate(TRAIN_TASKS[:4]):
+    methods = ("vla", "sft", "rft")
+    records, length = [], {label(m): {} for m in methods}
+    for i, cond in enumerate(CONDITIONS):
         base = 140.0 + 15 * i
-        means = {"VLA": base, "SFT": base * 0.93, "RFT": base * (1.08 if flipped else 0.85)}
+        means = {"vla": base, "sft": base * 0.93, "rft": base * (1.08 if flipped else 0.85)}
         for m in methods:
-            x = rng.normal(means[m], 20.0, size=40)
-            length[m][task] = Cell(float(x.mean()), float(x.std(ddof=1) / math.sqrt(40)), 40)
+            x = np.round(rng.normal(means[m], 20.0, size=40)).astype(int)
+            records.append({"method": m, "condition": cond, "lengths": x.tolist()})
+            length[label(m)][cond] = Cell(float(x.mean()), float(x.std(ddof=1) / math.sqrt(40)), 40)
     table = Table(
         "Mean length of successful trajectories (control steps), nominal instruction",
-        ("Task", *methods),
-        tuple((t, *(length[m][t] for m in methods)) for t in length["VLA"]),
+        ("Condition", *length),
+        tuple((c, *(length[m][c] for m in length)) for c in CONDITIONS),
         percent=False,
     )
-    return Experiment("E7", "Successful trajectory length", (table,), {"length": length}, (FIXTURE_NOTE,))
+    return Experiment("E7", "Successful trajectory length", (table,), {"lengths": records}, (FIXTURE_NOTE,))
 
 
 def e8(rng: np.random.Generator) -> Experiment:
@@ -321,61 +419,7 @@ def e8(rng: np.random.Generator) -> Experiment:
         ),
         percent=False,
     )
-    return Experiment("E8", "Search efficiency", (table,), {"points": points}, (FIXTURE_NOTE,))
-
-
-def _frames(rng: np.random.Generator, steps: int, success: bool, size: int = 64) -> np.ndarray:
-    """(R, S, S, 3) uint8: a grey gripper carrying a green cube towards a blue basket (or missing it)."""
-    frames = np.zeros((steps, size, size, 3), np.uint8)
-    frames[:] = (176, 140, 100)
-    start, goal = np.array([12.0, 46.0]), np.array([48.0, 16.0])
-    if not success:
-        goal = goal + rng.normal(0, 1, 2) * 4 + np.array([-22.0, 20.0])
-    for t in range(steps):
-        f = frames[t]
-        f[8:26, 40:58] = (60, 90, 200)  # basket
-        pos = start + (goal - start) * min(1.0, t / max(1, steps - 3))
-        y, x = (round(v) for v in pos)
-        f[max(0, y - 4) : y + 4, max(0, x - 4) : x + 4] = (40, 170, 60)
-        f[max(0, y - 7) : y - 4, max(0, x - 6) : x + 6] = (90, 90, 90)
-    return frames
-
-
-def write_media(run_dir: Path, rng: np.random.Generator) -> None:
-    """A small episode store: base and steered episodes of the same specs, one of them refused."""
-    from vlasteer.environment import EpisodeSpec
-    from vlasteer.rollouts.rollout import EpisodeResult
-    from vlasteer.rollouts.store import EpisodeStore
-
-    cases = [  # (task, seed, base success, steered success, gate)
-        ("cube_sort", 0, False, True, True),
-        ("cube_mug", 1, True, True, True),
-        ("microwave", 2, True, True, False),
-    ]
-    with EpisodeStore(run_dir / "store") as store:
-        for i, (task, seed, base_ok, steer_ok, gate) in enumerate(cases):
-            spec = EpisodeSpec(task, "viewpoint", seed, "nominal")
-            instruction = f"do the {task.replace('_', ' ')} task"
-            for job, ok, g, prompt in (
-                ("evaluate/VLA", base_ok, None, instruction),
-                ("evaluate/CP", steer_ok, gate, "pick up the green cube" if gate else instruction),
-            ):
-                frames = _frames(rng, 12, ok)
-                result = EpisodeResult(
-                    index=i,
-                    spec=spec,
-                    instruction=instruction,
-                    success=ok,
-                    length=60,
-                    prompts=[prompt] * 12,
-                    vla_ms=[6.0] * 12,
-                    lfp_ms=[0.0 if g is None else 20.0] * 12,
-                    env_ms=[1.0] * 12,
-                    gate=g,
-                    replan_steps=5,
-                    frames=frames,
-                )
-                store.append(job, result)
+    return Experiment("E8", "Search efficiency", (table,), {"synthetic": points}, (FIXTURE_NOTE,))
 
 
 def write_fixture(
