@@ -33,7 +33,6 @@ from dataclasses import dataclass
 from dataclasses import field
 from fractions import Fraction
 from pathlib import Path
-from typing import TYPE_CHECKING
 from typing import Any
 from typing import Protocol
 from typing import runtime_checkable
@@ -44,9 +43,6 @@ from vlasteer.config import write_json
 from vlasteer.errors import ConfigError
 from vlasteer.errors import VlasteerError
 from vlasteer.errors import check_name
-
-if TYPE_CHECKING:
-    from vlasteer.phases.schema import CalibrateConfig
 
 METHODS = ("conformal", "pac")
 FALLBACKS = ("never", "pooled")
@@ -503,6 +499,17 @@ class Calibrator(Protocol):
         ...
 
 
+class CalibrationRule(Protocol):
+    """What a calibrator reads of its configuration (``phases.schema.CalibrateConfig`` is one): the seam
+    names the fields rather than importing the pipeline's schema, so the dependency points one way."""
+
+    alpha: float
+    method: str
+    delta: float
+    per_task: bool
+    fallback: str
+
+
 @dataclass(frozen=True)
 class ConformalCalibrator:
     """The calibrator of the paper, with the PAC and per-task (Mondrian) options of the run's ``calibrate``.
@@ -511,7 +518,7 @@ class ConformalCalibrator:
     ``fallback``; the held-out combinations and N_cal are the stage's). ``vlasteer calibrate`` fits through it.
     """
 
-    config: CalibrateConfig
+    config: CalibrationRule
 
     def fit(
         self, scores: Any, delta_hat: Any, alpha: float | None = None, groups: Any = None
