@@ -17,7 +17,9 @@ Architecture (an encoder-decoder miniature of a VLM):
   learned attention, not string matching: which task word to copy, and when, comes from the images
   and the decoder state.
 
-Decoding is greedy, starts from ``[CLS]``, emits at least one token and stops at ``[SEP]``.
+Decoding is greedy, starts from ``[CLS]``, emits at least one token and stops each row at its ``[SEP]``.
+It is incremental, with a key/value cache (``lfps/builtin_decoder.py``): token-identical to decoding
+the whole prefix at every token, up to float near-ties, and several times faster on long lines.
 
 The output vocabulary is the whole WordPiece vocabulary, not restricted: RFT targets come from
 paraphrases that SFT never saw, and a restricted vocabulary could not say them. At decoding time only
@@ -36,6 +38,7 @@ from collections.abc import Mapping
 from collections.abc import Sequence
 from dataclasses import asdict
 from dataclasses import dataclass
+from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
@@ -55,6 +58,8 @@ from vlasteer.language_policy import clean_line
 from vlasteer.language_policy import fit
 from vlasteer.language_policy import read_manifest
 from vlasteer.language_policy import write_manifest
+from vlasteer.lfps.builtin_decoder import Decoded
+from vlasteer.lfps.builtin_decoder import greedy
 
 BACKEND = "builtin"
 TOKENIZER_FILE = "tokenizer.json"
@@ -272,6 +277,10 @@ class _Prompt:
     """(B, Lt) their WordPiece ids (what copying emits)."""
     task_pad: torch.Tensor
 
+    def select(self, index: torch.Tensor) -> _Prompt:
+        """The prompt of the given rows."""
+        return _Prompt(*(getattr(self, f.name)[index] for f in fields(self)))
+
 
 class BuiltinLFP:
     """The built-in LFP (see the module docstring); implements ``vlasteer.language_policy.LanguagePolicy``."""
@@ -306,12 +315,41 @@ class BuiltinLFP:
         return self._device
 
     def generate(self, observations: Observation, tasks: Sequence[str]) -> list[str]:
+        tok = self.tokenizer
+        return [clean_line(tok.decode(row)) for row in self.decode_tokens(observations, tasks).tokens]
+
+    def decode_tokens(
+        self,
+        observations: Observation,
+        tasks: Sequence[str],
+        *,
+        kv_cache: bool = True,
+        margins: bool = False,
+    ) -> Decoded:
+        """Greedy token ids per row (what ``generate`` detokenises); see ``lfps/builtin_decoder.py``.
+
+        ``kv_cache=False`` is the uncached reference decoder, kept for the equality test and the
+        speed benchmark; ``margins=True`` also records each step's lead of the chosen token.
+        """
         agent, wrist, tasks = check_inputs(observations, tasks)
-        out: list[str] = []
-        for s in range(0, len(tasks), self.config.inference_batch_size):
-            e = s + self.config.inference_batch_size
-            out += self._generate(agent[s:e], wrist[s:e], tasks[s:e])
-        return out
+        tokens: list[list[int]] = []
+        lead: list[list[float]] = []
+        with torch.inference_mode():
+            for s in range(0, len(tasks), self.config.inference_batch_size):
+                e = s + self.config.inference_batch_size
+                part = greedy(
+                    self.net,
+                    self._memory(agent[s:e], wrist[s:e], tasks[s:e]),
+                    bos_id=self.tokenizer.bos_id,
+                    eos_id=self.tokenizer.eos_id,
+                    banned=self._banned,
+                    max_tokens=self.config.max_target_tokens,
+                    kv_cache=kv_cache,
+                    margins=margins,
+                )
+                tokens += part.tokens
+                lead += part.margins or []
+        return Decoded(tokens, lead if margins else None)
 
     def features(self, observations: Observation, tasks: Sequence[str]) -> np.ndarray:
         agent, wrist, tasks = check_inputs(observations, tasks)
@@ -418,28 +456,3 @@ class BuiltinLFP:
             task.to(self._device),
             task_pad.to(self._device),
         )
-
-    def _generate(self, agent: np.ndarray, wrist: np.ndarray, tasks: list[str]) -> list[str]:
-        tok = self.tokenizer
-        with torch.inference_mode():
-            prompt = self._memory(agent, wrist, tasks)
-            B = prompt.memory.shape[0]
-            ids = torch.full((B, 1), tok.bos_id, dtype=torch.long, device=self._device)
-            finished = torch.zeros(B, dtype=torch.bool, device=self._device)
-            for t in range(self.config.max_target_tokens):
-                h = self.net.decode(prompt, ids)[:, -1:]
-                logits = self.net.log_probs(h, prompt)[:, 0].masked_fill(self._banned, float("-inf"))
-                if t == 0:  # an empty line is never a useful prompt for the VLA
-                    logits[:, tok.eos_id] = float("-inf")
-                nxt = logits.argmax(-1)
-                nxt = torch.where(finished, torch.full_like(nxt, tok.eos_id), nxt)
-                ids = torch.cat([ids, nxt[:, None]], 1)
-                finished |= nxt.eq(tok.eos_id)
-                if bool(finished.all()):
-                    break
-        out = []
-        for row in ids[:, 1:].tolist():
-            if tok.eos_id in row:
-                row = row[: row.index(tok.eos_id)]
-            out.append(clean_line(tok.decode(row)))
-        return out
