@@ -13,6 +13,7 @@ import pytest
 from vlasteer.language_policy import LanguageDataset
 from vlasteer.language_policy import LanguagePolicy
 from vlasteer.language_policy import TrainConfig
+from vlasteer.language_policy import clean_line
 from vlasteer.language_policy import load
 from vlasteer.lfps.builtin import BuiltinLFP
 from vlasteer.lfps.builtin import BuiltinLFPConfig
@@ -138,3 +139,65 @@ def test_copy_mechanism_names_an_object_it_never_said_in_training():
     lfp.train(ds, TrainConfig(learning_rate=3e-3, batch_size=8, epochs=20), progress=False)
     obs = ds.observations([0])
     assert lfp.generate(obs, ["put the pink cube in the basket"]) == ["grasp the pink cube"]
+
+
+def many_rows(n: int = 240, size: int = 32) -> tuple[dict, list[str]]:
+    """n rows of random images under a dozen task wordings (the fixture of the cache-equality tests)."""
+    rng = np.random.default_rng(1)
+    obs = {
+        "agent_image": rng.integers(0, 256, (n, size, size, 3), dtype=np.uint8),
+        "wrist_image": rng.integers(0, 256, (n, size, size, 3), dtype=np.uint8),
+    }
+    colours = ["red", "green", "blue", "yellow"]
+    tasks = [f"put the {colours[i % 4]} cube in the {colours[(i // 4) % 4]} basket" for i in range(n)]
+    tasks[::7] = [TASK] * len(tasks[::7])
+    return obs, tasks
+
+
+def assert_same_or_near_tie(lfp: BuiltinLFP, obs: dict, tasks: list[str]) -> int:
+    """Cached decodes equal the full-prefix reference token for token; a flip must be a float near-tie.
+
+    Returns how many rows were identical.
+    """
+    ref = lfp.decode_tokens(obs, tasks, kv_cache=False, margins=True)
+    new = lfp.decode_tokens(obs, tasks, kv_cache=True, margins=True)
+    same = 0
+    for r, (a, b) in enumerate(zip(ref.tokens, new.tokens, strict=True)):
+        if a == b:
+            same += 1
+            # the same steps were taken, and each step's lead agrees to float precision
+            np.testing.assert_allclose(new.margins[r], ref.margins[r], atol=1e-4)
+            continue
+        t = next((i for i, (x, y) in enumerate(zip(a, b, strict=False)) if x != y), min(len(a), len(b)))
+        assert ref.margins[r][t] < 1e-4, (
+            f"row {r} differs at token {t}, where the lead was {ref.margins[r][t]}"
+        )
+    assert lfp.generate(obs, tasks) == [clean_line(lfp.tokenizer.decode(row)) for row in new.tokens]
+    return same
+
+
+@pytest.mark.parametrize("copy", [False, True])
+def test_cached_decoding_equals_the_uncached_decoder_on_long_lines(copy):
+    # untrained: every line runs to the token cap, the case the cache speeds up most
+    lfp = BuiltinLFP(dataclasses.replace(SMALL, copy=copy, seed=3))
+    obs, tasks = many_rows(120 if copy else 240)
+    same = assert_same_or_near_tie(lfp, obs, tasks)
+    assert same >= 0.99 * len(tasks)
+    lengths = {len(row) for row in lfp.decode_tokens(obs, tasks).tokens}
+    assert max(lengths) == SMALL.max_target_tokens
+
+
+@pytest.mark.slow
+def test_cached_decoding_equals_the_uncached_decoder_after_training(trained):
+    # the trained LFP ends its lines at different lengths (5 and 8 tokens on its cue images), so rows
+    # leave the cached batch at different steps
+    lfp, _, _ = trained
+    cues = cue_dataset(100)
+    obs, tasks = many_rows(100)
+    obs = {k: np.concatenate([v, cues.observations(range(100))[k]]) for k, v in obs.items()}
+    tasks += list(cues.task)
+    assert assert_same_or_near_tie(lfp, obs, tasks) >= 0.99 * len(tasks)
+    tokens = lfp.decode_tokens(obs, tasks).tokens
+    assert len({len(row) for row in tokens}) > 1, "expected lines of several lengths"
+    assert all(row and lfp.tokenizer.eos_id not in row for row in tokens)
+    assert lfp.generate(cues.observations(range(4)), list(cues.task[:4])) == list(cues.target[:4])
