@@ -201,3 +201,26 @@ def test_cached_decoding_equals_the_uncached_decoder_after_training(trained):
     assert len({len(row) for row in tokens}) > 1, "expected lines of several lengths"
     assert all(row and lfp.tokenizer.eos_id not in row for row in tokens)
     assert lfp.generate(cues.observations(range(4)), list(cues.task[:4])) == list(cues.target[:4])
+
+
+def test_generate_after_features_reuses_the_gates_encoding_of_the_same_rows():
+    # a steered episode: the gate's features(o_0) on all rows, then generate(o_0) on the steered ones
+    lfp = BuiltinLFP(SMALL)
+    obs, tasks = many_rows(8)
+    steer = [1, 4, 6]
+    sub = {k: v[steer] for k, v in obs.items()}
+    fresh = lfp.generate(sub, [tasks[i] for i in steer])
+    runs = []
+    lfp.net.agent.register_forward_hook(lambda *_: runs.append(1))
+    lfp.features(obs, tasks)
+    assert lfp.generate(sub, [tasks[i] for i in steer]) == fresh
+    assert len(runs) == 1, "the agent-view encoder ran again for rows features had just encoded"
+    # other rows, or the same rows after the weights changed, are encoded afresh
+    other = lfp.generate({k: v[[0]] for k, v in obs.items()}, ["another task"])
+    assert len(runs) == 2
+    assert len(other) == 1
+    lfp.features(obs, tasks)
+    lfp.load_trainable_state(BuiltinLFP(dataclasses.replace(SMALL, seed=7)).trainable_state())
+    assert lfp.generate(sub, [tasks[i] for i in steer]) == BuiltinLFP(
+        dataclasses.replace(SMALL, seed=7)
+    ).generate(sub, [tasks[i] for i in steer])

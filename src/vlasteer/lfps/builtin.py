@@ -33,6 +33,7 @@ the Qwen3-VL backend's last prompt token. The tokenizer is uncased, so generated
 
 from __future__ import annotations
 
+import hashlib
 import shutil
 from collections.abc import Mapping
 from collections.abc import Sequence
@@ -303,6 +304,7 @@ class BuiltinLFP:
         banned = torch.zeros(self.tokenizer.vocab_size, dtype=torch.bool)
         banned[self.tokenizer.banned_ids] = True
         self._banned = banned.to(self._device)
+        self._shared: tuple[dict[bytes, int], _Prompt] | None = None  # see _shared_memory
 
     # -- the LanguagePolicy contract --------------------------------------------------------------
 
@@ -339,7 +341,7 @@ class BuiltinLFP:
                 e = s + self.config.inference_batch_size
                 part = greedy(
                     self.net,
-                    self._memory(agent[s:e], wrist[s:e], tasks[s:e]),
+                    self._shared_memory(agent[s:e], wrist[s:e], tasks[s:e]),
                     bos_id=self.tokenizer.bos_id,
                     eos_id=self.tokenizer.eos_id,
                     banned=self._banned,
@@ -349,6 +351,7 @@ class BuiltinLFP:
                 )
                 tokens += part.tokens
                 lead += part.margins or []
+        self._shared = None
         return Decoded(tokens, lead if margins else None)
 
     def features(self, observations: Observation, tasks: Sequence[str]) -> np.ndarray:
@@ -358,6 +361,9 @@ class BuiltinLFP:
             for s in range(0, len(tasks), self.config.inference_batch_size):
                 e = s + self.config.inference_batch_size
                 prompt = self._memory(agent[s:e], wrist[s:e], tasks[s:e])
+                if len(tasks) <= self.config.inference_batch_size:
+                    keys = _row_keys(agent, wrist, tasks)
+                    self._shared = ({k: i for i, k in enumerate(keys)}, prompt)
                 bos = torch.full((prompt.memory.shape[0], 1), self.tokenizer.bos_id, device=self._device)
                 h = self.net.decode(prompt, bos)[:, 0]
                 parts.append(h.float().cpu().numpy())
@@ -410,12 +416,14 @@ class BuiltinLFP:
         return [p for p in self.net.parameters() if p.requires_grad]
 
     def set_training(self, training: bool) -> None:
+        self._shared = None
         self.net.train(training)
 
     def trainable_state(self) -> dict[str, torch.Tensor]:
         return dict(self.net.state_dict())
 
     def load_trainable_state(self, state: Mapping[str, torch.Tensor]) -> None:
+        self._shared = None
         self.net.load_state_dict(dict(state))
 
     def loss(
@@ -442,6 +450,22 @@ class BuiltinLFP:
 
     # -- internals ---------------------------------------------------------------------------------
 
+    def _shared_memory(self, agent: np.ndarray, wrist: np.ndarray, tasks: list[str]) -> _Prompt:
+        """The prompt ``features`` just encoded when these rows are among its rows, else a fresh encoding.
+
+        A steered episode starts with the gate's ``features(o_0)`` and then ``generate(o_0)`` on the
+        rows it steers: the same images and tasks, so the image encoders need not run twice. The
+        match is on the rows' contents (a digest of both images and the task), and the shared
+        encoding lives only until the next ``generate`` or any change of weights.
+        """
+        shared = self._shared
+        if shared is not None:
+            index = shared[0]
+            keys = _row_keys(agent, wrist, tasks)
+            if all(k in index for k in keys):
+                return shared[1].select(torch.tensor([index[k] for k in keys], device=self._device))
+        return self._memory(agent, wrist, tasks)
+
     def _memory(self, agent: np.ndarray, wrist: np.ndarray, tasks: list[str]) -> _Prompt:
         ids = self.tokenizer.encode([clean_line(t) for t in tasks], self.config.max_task_tokens)
         L = max(1, max(len(x) for x in ids))
@@ -456,3 +480,16 @@ class BuiltinLFP:
             task.to(self._device),
             task_pad.to(self._device),
         )
+
+
+def _row_keys(agent: np.ndarray, wrist: np.ndarray, tasks: Sequence[str]) -> list[bytes]:
+    """A digest of each row's images (shape and pixels) and task."""
+    keys = []
+    for i, task in enumerate(tasks):
+        h = hashlib.blake2b(digest_size=16)
+        for image in (agent[i], wrist[i]):
+            h.update(repr(image.shape).encode())
+            h.update(np.ascontiguousarray(image).data)
+        h.update(task.encode())
+        keys.append(h.digest())
+    return keys
