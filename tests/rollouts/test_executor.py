@@ -15,6 +15,8 @@ from vlasteer.rollouts.executor import ProcessPoolExecutor
 from vlasteer.rollouts.executor import make_executor
 from vlasteer.rollouts.executor import run_jobs
 from vlasteer.rollouts.executor import shard
+from vlasteer.rollouts.executor import split_units
+from vlasteer.rollouts.executor import unit_count
 from vlasteer.rollouts.language_sources import OracleSubtasks
 from vlasteer.rollouts.language_sources import TaskInstruction
 from vlasteer.rollouts.store import EpisodeStore
@@ -150,6 +152,58 @@ def test_run_jobs_packs_small_jobs_into_one_batch(reference):
     apart = InProcessExecutor().map(small)
     assert outcome(packed) == outcome(apart)
     assert [r.spec for rs in packed for r in rs] == specs
+
+
+def test_a_batch_is_cut_into_whole_rounds_of_workers_each_unit_at_most_shard_size():
+    assert unit_count(336, 256, 1) == 2  # the fit-head batch: no longer one unit of 256 and one of 80
+    assert unit_count(336, 256, 2) == 2
+    assert unit_count(600, 256, 2) == 4  # 3 units would leave a worker idle in the last round
+    assert unit_count(40, 256, 2) == 2
+    assert unit_count(1, 256, 2) == 1
+    assert unit_count(10, None, 1) == 1
+    assert unit_count(10, None, 3) == 3
+
+
+@pytest.mark.parametrize("sizes", [(9, 7), (1, 1, 1, 1, 1), (40, 3, 17, 2), (5, 5, 5)])
+@pytest.mark.parametrize("n", [1, 2, 3, 4])
+def test_units_hold_a_near_equal_share_of_every_job_as_one_run(sizes, n):
+    members = [(j, i) for j, m in enumerate(sizes) for i in range(m)]
+    units = split_units(members, n)
+    assert sorted(m for u in units for m in u) == sorted(members)
+    lengths = [len(u) for u in units]
+    assert max(lengths) - min(lengths) <= 1
+    for j in range(len(sizes)):
+        shares = [sum(1 for jj, _ in u if jj == j) for u in units]
+        assert max(shares) - min(shares) <= 1
+        for u in units:  # a job's episodes in a unit are consecutive and in spec order: one source
+            mine = [k for k, (jj, _) in enumerate(u) if jj == j]
+            if mine:
+                assert mine == list(range(mine[0], mine[0] + len(mine)))
+                assert [u[k][1] for k in mine] == sorted(u[k][1] for k in mine)
+
+
+class TwoWorkers(InProcessExecutor):
+    """In-process, but reports two workers, and records the units it is given."""
+
+    workers = 2
+
+    def __init__(self) -> None:
+        self.units: list[Job] = []
+
+    def imap(self, jobs):
+        self.units = list(jobs)
+        return super().imap(jobs)
+
+
+def test_run_jobs_gives_each_worker_a_share_of_every_job(reference):
+    ex = TwoWorkers()
+    got = run_jobs(ex, jobs(b=4), progress=False)
+    assert outcome(got) == reference
+    assert len(ex.units) == 2
+    for unit in ex.units:  # 9 base and 7 oracle episodes: 4 or 5 of one and 3 or 4 of the other each
+        seeds = [s.seed for s in unit.specs]
+        assert sum(s < 100 for s in seeds) in (4, 5)
+        assert sum(s >= 100 for s in seeds) in (3, 4)
 
 
 def test_bad_executor_config_is_explained():

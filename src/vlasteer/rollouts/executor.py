@@ -73,6 +73,8 @@ class Job:
 
 @runtime_checkable
 class Executor(Protocol):
+    """Backends also say how many jobs run at once as ``workers`` (``run_jobs`` reads it; 1 if absent)."""
+
     def map(self, jobs: Sequence[Job]) -> list[list[EpisodeResult]]:
         """Run every job; ``result[j][i]`` is the episode of ``jobs[j].specs[i]``."""
         ...
@@ -150,6 +152,8 @@ def _collect(pairs: Iterator[tuple[int, list[EpisodeResult]]], n: int) -> list[l
 class InProcessExecutor:
     """Runs jobs in order, in this process."""
 
+    workers = 1
+
     def imap(self, jobs: Sequence[Job]) -> Iterator[tuple[int, list[EpisodeResult]]]:
         for i, job in enumerate(jobs):
             yield i, run_job(job)
@@ -168,6 +172,7 @@ class ProcessPoolExecutor:
         if max_job_attempts < 1:
             raise ConfigError(f"max_job_attempts must be >= 1, got {max_job_attempts}")
         self.max_workers = max_workers
+        self.workers = max_workers
         self.max_job_attempts = max_job_attempts
         self._pool = None
 
@@ -267,6 +272,8 @@ class RayExecutor:
                 ray.init(num_cpus=num_cpus, **kwargs)
             else:
                 ray.init(address=address, **kwargs)
+        # tasks that can run at once: what run_jobs cuts a batch for
+        self.workers = max(1, int(ray.cluster_resources().get("CPU", 1) // cpus_per_job))
         # Ray retries a task whose worker or node dies; exceptions raised by the job itself are not retried
         self.max_retries = max_retries
         self._remote = ray.remote(num_cpus=cpus_per_job, max_retries=max_retries)(_ray_task)
@@ -360,6 +367,43 @@ def _group_key(job: Job) -> Any:
         return (id(job.env), id(job.vla), job.rollout)
 
 
+def unit_count(episodes: int, shard_size: int | None, workers: int) -> int:
+    """Units for a group of ``episodes``: at most ``shard_size`` episodes each, and whole rounds of ``workers``.
+
+    With one unit per ``shard_size`` alone, 336 episodes became units of 256 and 80, and a second
+    worker sat idle for most of the batch; with two workers they now become two units of 168.
+    """
+    n = 1 if shard_size is None else -(-episodes // shard_size)
+    if workers > 1:
+        n = -(-max(n, workers) // workers) * workers
+    return max(1, min(n, episodes))
+
+
+def split_units(members: Sequence[tuple[int, int]], n: int) -> list[list[tuple[int, int]]]:
+    """Deal ``(job, spec)`` pairs into ``n`` units that each hold a near-equal share of every job.
+
+    Units of equal size are not enough: the episodes of one job can cost ten times another's (a
+    closed-loop LFP against the bare VLA), and cut in order, one unit would get all of one method.
+    So each job is cut into ``n`` contiguous pieces, one per unit (a job stays one run of episodes,
+    one language source, in each unit), and the pieces one longer than the rest go to the units
+    that have had fewest so far, so unit sizes differ by at most one.
+    """
+    units: list[list[tuple[int, int]]] = [[] for _ in range(n)]
+    by_job: dict[int, list[tuple[int, int]]] = {}
+    for m in members:
+        by_job.setdefault(m[0], []).append(m)
+    start = 0
+    for episodes in by_job.values():
+        base, extra = divmod(len(episodes), n)
+        k = 0
+        for u in range(n):
+            size = base + ((u - start) % n < extra)
+            units[u] += episodes[k : k + size]
+            k += size
+        start = (start + extra) % n
+    return [u for u in units if u]
+
+
 def run_jobs(
     executor: Executor,
     jobs: Sequence[Job],
@@ -373,7 +417,9 @@ def run_jobs(
     Episodes of jobs that share the env, VLA and rollout config are packed together and cut into units
     of at most ``shard_size`` episodes (None: one unit per group), each unit one engine run with a
     source per episode. So many small jobs (search candidates of 25 rollouts) fill the same env batch,
-    the units spread over the workers, and a kill loses at most the units in flight.
+    the units spread over the workers, and a kill loses at most the units in flight. A group is cut
+    into at least as many units as the executor has workers, each with its share of every job
+    (``split_units``), so the workers finish together.
     Returns ``result[j][i]`` for ``jobs[j].specs[i]`` (stored episodes are read back without frames).
     """
     from vlasteer.rollouts.store import check_unique
@@ -389,10 +435,9 @@ def run_jobs(
         if todo:
             groups.setdefault(_group_key(job), []).extend(todo)
     units: list[tuple[list[tuple[int, int]], Job]] = []
+    workers = max(1, int(getattr(executor, "workers", 1)))
     for members in groups.values():
-        size = shard_size or len(members)
-        for k in range(0, len(members), size):
-            part = members[k : k + size]
+        for part in split_units(members, unit_count(len(members), shard_size, workers)):
             runs: list[list] = []  # consecutive episodes of the same job share one source
             for j, _ in part:
                 if runs and runs[-1][0] == j:
