@@ -266,3 +266,27 @@ def test_the_worker_cache_closes_what_it_evicts_least_recently_used_first() -> N
         assert not extra.closed
     finally:
         executor._CACHE.clear()
+
+
+def test_a_ray_cluster_that_refuses_the_driver_names_the_token_step(monkeypatch):
+    ray = pytest.importorskip("ray")
+    from ray.exceptions import AuthenticationError
+
+    from vlasteer.errors import VlasteerError
+    from vlasteer.rollouts.executor import RayExecutor
+
+    # what ray.init(address=...) raises when the cluster uses token authentication and this machine has no token
+    message = "Token authentication is enabled but no authentication token was found."
+
+    def refuse(*args, **kwargs):
+        raise AuthenticationError(message)
+
+    monkeypatch.setattr(ray, "is_initialized", lambda: False)
+    monkeypatch.setattr(ray, "init", refuse)
+    with pytest.raises(VlasteerError) as caught:
+        RayExecutor(address="head:6379")
+    text = str(caught.value)
+    assert "head:6379" in text
+    assert message in text
+    assert "ray get-auth-token --generate" in text
+    assert "every" in text

@@ -37,6 +37,7 @@ from typing import runtime_checkable
 from vlasteer.environment import EpisodeSpec
 from vlasteer.environment import VecEnv
 from vlasteer.errors import ConfigError
+from vlasteer.errors import VlasteerError
 from vlasteer.rollouts.language_sources import LanguageSource
 from vlasteer.rollouts.rollout import EpisodeResult
 from vlasteer.rollouts.rollout import RolloutConfig
@@ -271,7 +272,10 @@ class RayExecutor:
             if address is None:
                 ray.init(num_cpus=num_cpus, **kwargs)
             else:
-                ray.init(address=address, **kwargs)
+                try:
+                    ray.init(address=address, **kwargs)
+                except ConnectionError as err:  # ray.exceptions.AuthenticationError is one too
+                    raise VlasteerError(ray_connection_help(address, err)) from err
         # tasks that can run at once: what run_jobs cuts a batch for
         self.workers = max(1, int(ray.cluster_resources().get("CPU", 1) // cpus_per_job))
         # Ray retries a task whose worker or node dies; exceptions raised by the job itself are not retried
@@ -318,6 +322,22 @@ class RayExecutor:
 
     def shutdown(self) -> None:
         self._ray.shutdown()
+
+
+RAY_TOKEN_STEPS = (
+    "Ray 2.61 starts clusters with token authentication, and every node and the driver need the same "
+    "token: run `ray get-auth-token --generate` once (it writes ~/.ray/auth_token), copy that file to "
+    "~/.ray/auth_token on every machine (or point RAY_AUTH_TOKEN_PATH at it), then `ray start --head` "
+    "on the head and `ray start --address=HEAD:6379` on the others (docs/rollouts.md, 'A search on a "
+    "Ray cluster')"
+)
+
+
+def ray_connection_help(address: str, err: BaseException) -> str:
+    """What to do when ``ray.init(address=...)`` fails: the cause, then the token steps."""
+    return (
+        f"could not connect to the Ray cluster at {address!r}: {type(err).__name__}: {err}\n{RAY_TOKEN_STEPS}"
+    )
 
 
 def _ray_task(index: int, job: Job) -> tuple[int, list[EpisodeResult]]:
