@@ -129,21 +129,30 @@ def equality(lfp, obs, tasks) -> dict[str, Any]:
 
 
 def time_builtin(lfp, obs, tasks, repeats: int) -> dict[str, float]:
-    """CPU ms per call: uncached vs cached generate, features, and a steered episode's first step."""
+    """CPU ms per call: uncached vs cached generate, features, and a steered episode's first step.
+
+    ``set_training(False)`` (a no-op on an LFP in eval mode otherwise) drops the encoding a previous
+    ``features`` call left to share, so only ``o0_shared`` gets one.
+    """
 
     def uncached():
+        lfp.set_training(False)
         return [lfp.tokenizer.decode(r) for r in lfp.decode_tokens(obs, tasks, kv_cache=False).tokens]
+
+    def cached():
+        lfp.set_training(False)
+        return lfp.generate(obs, tasks)
 
     def steered_first_step(share: bool):
         lfp.features(obs, tasks)
         if not share:
-            lfp.set_training(False)  # drops the encoding features just shared (a no-op otherwise)
+            lfp.set_training(False)
         return lfp.generate(obs, tasks)
 
     return timed_pair(
         {
             "uncached": uncached,
-            "cached": lambda: lfp.generate(obs, tasks),
+            "cached": cached,
             "o0_not_shared": lambda: steered_first_step(share=False),
             "o0_shared": lambda: steered_first_step(share=True),
             "features": lambda: lfp.features(obs, tasks),

@@ -16,6 +16,15 @@ finite workload (long failing episodes), not of the engine; "overhead" covers th
 the run and averaged), so the script also reports the time spent inside env and VLA calls during the
 run itself: "in-call" share, and wall / in-call - 1, the engine's own bookkeeping cost.
 
+``--executors`` measures executor scaling instead: episodes/s of ``run_jobs`` on an evaluation-like
+mix (``mix_tasks`` training tasks in the LFP's scene x {the VLA alone, the closed-loop built-in LFP} x
+``mix_episodes``), in-process and with 1 and 2 workers of the process pool and of a local Ray, the
+runs interleaved (``mix_repeats`` rounds) so load from other jobs falls on all of them, and checks
+that every executor gave the in-process results. Worker start-up (spawn, imports, loading the VLA
+and the LFP) is part of each run, as it is of each stage of a pipeline.
+
+    OMP_NUM_THREADS=1 .venv/bin/python bench/rollout_speed.py --executors --json docs/results/executor_scaling.json
+
 Backends: ``real`` = the built-in tabletop with the built-in VLA (the shipped checkpoint, or the same
 network untrained when no checkpoint is there: the cost is the same); ``fake`` = the numpy fakes in
 ``vlasteer.testing.fakes``; ``auto`` = real when importable.
@@ -23,6 +32,7 @@ network untrained when no checkpoint is there: the cost is the same); ``fake`` =
 
 from __future__ import annotations
 
+import os
 import platform
 import statistics
 import sys
@@ -59,6 +69,22 @@ class BenchConfig:
     """Seconds spent measuring each raw rate."""
     json: str | None = None
     """Write the results here as JSON."""
+    executors: bool = False
+    """Measure executor scaling (1 vs 2 workers, process and Ray) on the evaluation-like mix instead."""
+    mix_tasks: int = 4
+    """--executors: training tasks in the mix."""
+    mix_episodes: int = 8
+    """--executors: episodes per (task, method)."""
+    mix_batch: int = 16
+    """--executors: env slots per worker."""
+    mix_max_steps: int | None = 100
+    """--executors: cut episodes off here (None: each task's own limit)."""
+    mix_lfp: str | None = None
+    """--executors: the LFP of the closed-loop method (None: an untrained built-in LFP, pi^Base's long lines)."""
+    mix_repeats: int = 1
+    """--executors: interleaved rounds over the executors."""
+    mix_executors: tuple[str, ...] = ("process", "ray")
+    """--executors: pooled backends to measure at 1 and 2 workers (in-process always runs)."""
 
     def __post_init__(self) -> None:
         if self.backend not in ("auto", "real", "fake"):
@@ -306,6 +332,84 @@ def bench_one(make_env, vla, specs, b: int, cfg: BenchConfig) -> dict[str, Any]:
     }
 
 
+def mix_jobs(cfg: BenchConfig, lfp_path: str) -> list:
+    """The evaluation-like mix: per training task, the VLA alone and the closed-loop LFP, on shared seeds."""
+    from functools import partial
+
+    from vlasteer.envs.registry import get_benchmark
+    from vlasteer.envs.tabletop.tasks import TRAIN_TASKS
+    from vlasteer.phases.factories import builtin_vla
+    from vlasteer.phases.factories import closed_loop
+    from vlasteer.rollouts.executor import Job
+    from vlasteer.rollouts.rollout import RolloutConfig
+
+    env = get_benchmark("tabletop").env_factory(cfg.mix_batch)
+    rollout = RolloutConfig(max_steps=cfg.mix_max_steps, progress=False)
+    methods = {"vla": TaskInstruction, "lfp": partial(closed_loop, lfp_path)}
+    jobs = []
+    for task in TRAIN_TASKS[: cfg.mix_tasks]:
+        specs = tuple(EpisodeSpec(task=task, condition="viewpoint", seed=s) for s in range(cfg.mix_episodes))
+        for name, source in methods.items():
+            jobs.append(
+                Job(f"{name}/{task}", env, partial(builtin_vla, None), source, specs, rollout=rollout)
+            )
+    return jobs
+
+
+def executor_scaling(cfg: BenchConfig) -> dict[str, Any]:
+    import tempfile
+
+    from vlasteer.rollouts.executor import make_executor
+    from vlasteer.rollouts.executor import run_jobs
+
+    with tempfile.TemporaryDirectory() as tmp:
+        lfp_path = cfg.mix_lfp
+        if lfp_path is None:
+            from vlasteer.lfps.builtin import BuiltinLFP
+
+            lfp_path = str(BuiltinLFP().save(Path(tmp) / "lfp_base"))
+        jobs = mix_jobs(cfg, lfp_path)
+        episodes = sum(len(j.specs) for j in jobs)
+        kinds = [("inprocess", 1)] + [(k, w) for k in cfg.mix_executors for w in (1, 2)]
+        walls: dict[str, list[float]] = {f"{k}-{w}": [] for k, w in kinds}
+        reference = None
+        identical = True
+        for _ in range(cfg.mix_repeats):
+            for kind, workers in kinds:
+                if kind == "inprocess":
+                    ex = make_executor("inprocess")
+                elif kind == "process":
+                    ex = make_executor("process", max_workers=workers)
+                else:
+                    ex = make_executor("ray", num_cpus=workers)
+                t0 = time.perf_counter()
+                try:
+                    got = run_jobs(ex, jobs, progress=False)
+                finally:
+                    if kind != "inprocess":
+                        ex.shutdown()
+                wall = time.perf_counter() - t0
+                walls[f"{kind}-{workers}"].append(wall)
+                outcome = [[(r.spec, r.success, r.length, r.prompts, r.error) for r in rs] for rs in got]
+                reference = reference if reference is not None else outcome
+                identical &= outcome == reference
+                print(f"{kind:>9} x{workers}: {episodes / wall:6.2f} episodes/s ({wall:6.1f} s)", flush=True)
+    rates = {k: episodes / statistics.median(v) for k, v in walls.items()}
+    scaling = {k: rates[f"{k}-2"] / rates[f"{k}-1"] for k in cfg.mix_executors}
+    for k, v in scaling.items():
+        print(f"{k}: 2 workers / 1 worker = {v:.2f}x episodes/s (target >= 1.6x)")
+    print(f"every executor gave the in-process results: {identical}")
+    return {
+        "episodes": episodes,
+        "lfp": cfg.mix_lfp or "untrained built-in LFP",
+        "wall_s": walls,
+        "episodes_per_s": rates,
+        "two_over_one_worker": scaling,
+        "identical_results": identical,
+        "success": float(np.mean([e[1] for rs in reference for e in rs])),
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     cfg = parse(BenchConfig, argv, prog="rollout_speed.py", description=__doc__.split("\n")[0])
     try:
@@ -314,6 +418,14 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(1)
     except ImportError:
         pass
+    if cfg.executors:
+        result = executor_scaling(cfg)
+        if cfg.json:
+            note = f"shared: {os.cpu_count()} cores, other engineers' jobs running (load average {os.getloadavg()[0]:.1f} at the end)"
+            machine = {"platform": platform.platform(), "python": sys.version.split()[0], "note": note}
+            write_json(cfg.json, {"machine": machine, "config": cfg, **result})
+            print(f"wrote {cfg.json}")
+        return 0
     make_env, vla, specs, backend = make_backend(cfg)
     print(f"backend: {backend}")
     rows = []
