@@ -20,8 +20,9 @@ run itself: "in-call" share, and wall / in-call - 1, the engine's own bookkeepin
 mix (``mix_tasks`` training tasks in the LFP's scene x {the VLA alone, the closed-loop built-in LFP} x
 ``mix_episodes``), in-process and with 1 and 2 workers of the process pool and of a local Ray, the
 runs interleaved (``mix_repeats`` rounds) so load from other jobs falls on all of them, and checks
-that every executor gave the in-process results. Worker start-up (spawn, imports, loading the VLA
-and the LFP) is part of each run, as it is of each stage of a pipeline.
+that every executor gave the in-process results. Worker start-up (spawn, imports, building the env,
+loading the VLA and the LFP, which a pipeline stage pays once per worker) is timed apart, by a
+warm-up of two 5-step episodes per worker before the timed run; rates are given without and with it.
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/rollout_speed.py --executors --json docs/results/executor_scaling.json
 
@@ -32,6 +33,7 @@ network untrained when no checkpoint is there: the cost is the same); ``fake`` =
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import platform
 import statistics
@@ -361,6 +363,7 @@ def executor_scaling(cfg: BenchConfig) -> dict[str, Any]:
 
     from vlasteer.rollouts.executor import make_executor
     from vlasteer.rollouts.executor import run_jobs
+    from vlasteer.rollouts.rollout import RolloutConfig
 
     with tempfile.TemporaryDirectory() as tmp:
         lfp_path = cfg.mix_lfp
@@ -372,39 +375,61 @@ def executor_scaling(cfg: BenchConfig) -> dict[str, Any]:
         episodes = sum(len(j.specs) for j in jobs)
         kinds = [("inprocess", 1)] + [(k, w) for k in cfg.mix_executors for w in (1, 2)]
         walls: dict[str, list[float]] = {f"{k}-{w}": [] for k, w in kinds}
+        starts: dict[str, list[float]] = {f"{k}-{w}": [] for k, w in kinds}
+        short = RolloutConfig(max_steps=5, progress=False)
+        warm = [
+            dataclasses.replace(j, name=f"warm/{j.name}", specs=j.specs[:1], rollout=short) for j in jobs[:2]
+        ]
         reference = None
         identical = True
         for _ in range(cfg.mix_repeats):
             for kind, workers in kinds:
+                t0 = time.perf_counter()  # a local Ray starts in make_executor: part of start-up
                 if kind == "inprocess":
                     ex = make_executor("inprocess")
                 elif kind == "process":
                     ex = make_executor("process", max_workers=workers)
                 else:
                     ex = make_executor("ray", num_cpus=workers)
-                t0 = time.perf_counter()
                 try:
+                    # start-up: every worker builds the env, loads the VLA and the LFP (a stage pays this once)
+                    ex.map(warm * workers)
+                    t1 = time.perf_counter()
                     got = run_jobs(ex, jobs, progress=False)
+                    wall = time.perf_counter() - t1
                 finally:
                     if kind != "inprocess":
                         ex.shutdown()
-                wall = time.perf_counter() - t0
                 walls[f"{kind}-{workers}"].append(wall)
+                starts[f"{kind}-{workers}"].append(t1 - t0)
                 outcome = [[(r.spec, r.success, r.length, r.prompts, r.error) for r in rs] for rs in got]
                 reference = reference if reference is not None else outcome
                 identical &= outcome == reference
-                print(f"{kind:>9} x{workers}: {episodes / wall:6.2f} episodes/s ({wall:6.1f} s)", flush=True)
+                print(
+                    f"{kind:>9} x{workers}: {episodes / wall:6.2f} episodes/s ({wall:6.1f} s after {t1 - t0:5.1f} s of start-up)",
+                    flush=True,
+                )
     rates = {k: episodes / statistics.median(v) for k, v in walls.items()}
+    cold = {
+        k: episodes / statistics.median([w + s for w, s in zip(walls[k], starts[k], strict=True)])
+        for k in walls
+    }
     scaling = {k: rates[f"{k}-2"] / rates[f"{k}-1"] for k in cfg.mix_executors}
+    scaling_cold = {k: cold[f"{k}-2"] / cold[f"{k}-1"] for k in cfg.mix_executors}
     for k, v in scaling.items():
-        print(f"{k}: 2 workers / 1 worker = {v:.2f}x episodes/s (target >= 1.6x)")
+        print(
+            f"{k}: 2 workers / 1 worker = {v:.2f}x episodes/s warm, {scaling_cold[k]:.2f}x with start-up (target >= 1.6x)"
+        )
     print(f"every executor gave the in-process results: {identical}")
     return {
         "episodes": episodes,
         "lfp": cfg.mix_lfp or "untrained built-in LFP",
         "wall_s": walls,
+        "start_up_s": starts,
         "episodes_per_s": rates,
+        "episodes_per_s_with_start_up": cold,
         "two_over_one_worker": scaling,
+        "two_over_one_worker_with_start_up": scaling_cold,
         "identical_results": identical,
         "success": float(np.mean([e[1] for rs in reference for e in rs])),
     }
