@@ -23,6 +23,8 @@ runs interleaved (``mix_repeats`` rounds) so load from other jobs falls on all o
 that every executor gave the in-process results. Worker start-up (spawn, imports, building the env,
 loading the VLA and the LFP, which a pipeline stage pays once per worker) is timed apart, by a
 warm-up of two 5-step episodes per worker before the timed run; rates are given without and with it.
+``process-unsplit`` is the 2-worker pool cut as ``run_jobs`` cut batches before it asked the executor
+for its workers: a batch under 256 episodes was one unit, so one worker ran it all.
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/rollout_speed.py --executors --json docs/results/executor_scaling.json
 
@@ -358,6 +360,24 @@ def mix_jobs(cfg: BenchConfig, lfp_path: str) -> list:
     return jobs
 
 
+class Unsplit:
+    """A pool that ``run_jobs`` sees as one worker: the split it made before it asked (one unit per 256 episodes)."""
+
+    workers = 1
+
+    def __init__(self, inner) -> None:
+        self.inner = inner
+
+    def imap(self, jobs):
+        return self.inner.imap(jobs)
+
+    def map(self, jobs):
+        return self.inner.map(jobs)
+
+    def shutdown(self) -> None:
+        self.inner.shutdown()
+
+
 def executor_scaling(cfg: BenchConfig) -> dict[str, Any]:
     import tempfile
 
@@ -374,6 +394,8 @@ def executor_scaling(cfg: BenchConfig) -> dict[str, Any]:
         jobs = mix_jobs(cfg, lfp_path)
         episodes = sum(len(j.specs) for j in jobs)
         kinds = [("inprocess", 1)] + [(k, w) for k in cfg.mix_executors for w in (1, 2)]
+        if "process" in cfg.mix_executors:
+            kinds.append(("process-unsplit", 2))
         walls: dict[str, list[float]] = {f"{k}-{w}": [] for k, w in kinds}
         starts: dict[str, list[float]] = {f"{k}-{w}": [] for k, w in kinds}
         short = RolloutConfig(max_steps=5, progress=False)
@@ -389,6 +411,8 @@ def executor_scaling(cfg: BenchConfig) -> dict[str, Any]:
                     ex = make_executor("inprocess")
                 elif kind == "process":
                     ex = make_executor("process", max_workers=workers)
+                elif kind == "process-unsplit":
+                    ex = Unsplit(make_executor("process", max_workers=workers))
                 else:
                     ex = make_executor("ray", num_cpus=workers)
                 try:
@@ -416,6 +440,9 @@ def executor_scaling(cfg: BenchConfig) -> dict[str, Any]:
     }
     scaling = {k: rates[f"{k}-2"] / rates[f"{k}-1"] for k in cfg.mix_executors}
     scaling_cold = {k: cold[f"{k}-2"] / cold[f"{k}-1"] for k in cfg.mix_executors}
+    if "process-unsplit-2" in rates:
+        scaling["process-unsplit"] = rates["process-unsplit-2"] / rates["process-1"]
+        scaling_cold["process-unsplit"] = cold["process-unsplit-2"] / cold["process-1"]
     for k, v in scaling.items():
         print(
             f"{k}: 2 workers / 1 worker = {v:.2f}x episodes/s warm, {scaling_cold[k]:.2f}x with start-up (target >= 1.6x)"
