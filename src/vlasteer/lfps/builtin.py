@@ -17,7 +17,7 @@ Architecture (an encoder-decoder miniature of a VLM):
   learned attention, not string matching: which task word to copy, and when, comes from the images
   and the decoder state.
 
-Decoding is greedy, starts from ``[CLS]``, emits at least one token and stops each row at its ``[SEP]``.
+The network is in ``lfps/builtin_net.py``. Decoding is greedy, starts from ``[CLS]``, emits at least one token and stops each row at its ``[SEP]``.
 It is incremental, with a key/value cache (``lfps/builtin_decoder.py``): token-identical to decoding
 the whole prefix at every token, up to float near-ties, and several times faster on long lines.
 
@@ -39,7 +39,6 @@ from collections.abc import Mapping
 from collections.abc import Sequence
 from dataclasses import asdict
 from dataclasses import dataclass
-from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
@@ -61,6 +60,8 @@ from vlasteer.language_policy import read_manifest
 from vlasteer.language_policy import write_manifest
 from vlasteer.lfps.builtin_decoder import Decoded
 from vlasteer.lfps.builtin_decoder import greedy
+from vlasteer.lfps.builtin_net import BuiltinNet
+from vlasteer.lfps.builtin_net import Prompt
 
 BACKEND = "builtin"
 TOKENIZER_FILE = "tokenizer.json"
@@ -164,125 +165,6 @@ class WordPiece:
         return self._tok.decode(list(ids), skip_special_tokens=True)
 
 
-class _ViewEncoder(nn.Module):
-    """(B, S, S, 3) uint8 -> (B, 16, d): a strided CNN pooled to a 4 x 4 grid of tokens."""
-
-    def __init__(self, d: int, image_size: int) -> None:
-        super().__init__()
-        self.image_size = image_size
-        self.net = nn.Sequential(
-            nn.Conv2d(3, 32, 5, stride=2, padding=2),
-            nn.GELU(),
-            nn.Conv2d(32, 64, 3, stride=2, padding=1),
-            nn.GELU(),
-            nn.Conv2d(64, 128, 3, stride=2, padding=1),
-            nn.GELU(),
-            nn.Conv2d(128, d, 3, stride=2, padding=1),
-            nn.AdaptiveAvgPool2d(4),
-        )
-        self.pos = nn.Parameter(torch.randn(16, d) * 0.02)
-        self.norm = nn.LayerNorm(d)
-
-    def forward(self, images: torch.Tensor) -> torch.Tensor:
-        x = images.permute(0, 3, 1, 2).float().div(255.0).sub(0.5).div(0.25)
-        if x.shape[-2:] != (self.image_size, self.image_size):
-            x = F.interpolate(
-                x, size=(self.image_size,) * 2, mode="bilinear", antialias=True, align_corners=False
-            )
-        tokens = self.net(x).flatten(2).transpose(1, 2)  # (B, 16, d)
-        return self.norm(tokens + self.pos)
-
-
-class _Net(nn.Module):
-    def __init__(self, cfg: BuiltinLFPConfig, vocab_size: int) -> None:
-        super().__init__()
-        d = cfg.d_model
-        self.agent = _ViewEncoder(d, cfg.image_size)
-        self.wrist = _ViewEncoder(d, cfg.image_size)
-        self.embed = nn.Embedding(vocab_size, d)
-        nn.init.normal_(self.embed.weight, std=0.02)
-        self.task_pos = nn.Parameter(torch.randn(cfg.max_task_tokens, d) * 0.02)
-        self.dec_pos = nn.Parameter(torch.randn(cfg.max_target_tokens + 1, d) * 0.02)
-        self.segment = nn.Embedding(3, d)  # agent, wrist, task
-        enc_layer = nn.TransformerEncoderLayer(
-            d, cfg.num_heads, cfg.ff_dim, cfg.dropout, activation="gelu", batch_first=True, norm_first=True
-        )
-        self.encoder = nn.TransformerEncoder(enc_layer, cfg.encoder_layers, enable_nested_tensor=False)
-        self.enc_norm = nn.LayerNorm(d)
-        dec_layer = nn.TransformerDecoderLayer(
-            d, cfg.num_heads, cfg.ff_dim, cfg.dropout, activation="gelu", batch_first=True, norm_first=True
-        )
-        self.decoder = nn.TransformerDecoder(dec_layer, cfg.decoder_layers)
-        self.dec_norm = nn.LayerNorm(d)
-        self.copy = cfg.copy
-        if cfg.copy:
-            self.copy_query = nn.Linear(d, d)
-            self.copy_key = nn.Linear(d, d)
-            self.copy_gate = nn.Linear(2 * d, 1)
-
-    def encode(
-        self, agent: torch.Tensor, wrist: torch.Tensor, task_ids: torch.Tensor, task_pad: torch.Tensor
-    ) -> _Prompt:
-        a = self.agent(agent) + self.segment.weight[0]
-        w = self.wrist(wrist) + self.segment.weight[1]
-        t = self.embed(task_ids) + self.task_pos[: task_ids.shape[1]] + self.segment.weight[2]
-        x = torch.cat([a, w, t], dim=1)
-        n_img = a.shape[1] + w.shape[1]
-        pad = torch.cat([torch.zeros(a.shape[0], n_img, dtype=torch.bool, device=x.device), task_pad], 1)
-        memory = self.enc_norm(self.encoder(x, src_key_padding_mask=pad))
-        return _Prompt(memory, pad, memory[:, n_img:], task_ids, task_pad)
-
-    def decode(self, prompt: _Prompt, ids: torch.Tensor) -> torch.Tensor:
-        """Decoder hidden states (B, T, d) after the final LayerNorm, for input token ids (B, T)."""
-        T = ids.shape[1]
-        x = self.embed(ids) + self.dec_pos[:T]
-        if self.copy:
-            # A word said before also enters as the task's encoder state wherever the task holds it.
-            # A copied word the LFP never said in training has an untrained embedding; its task
-            # state (a colour slot, an object slot) still tells the decoder where it is in the line.
-            match = ids[:, :, None].eq(prompt.task_ids[:, None, :]) & ~prompt.task_pad[:, None, :]
-            match = match.to(x.dtype)
-            x = x + (match / match.sum(-1, keepdim=True).clamp_min(1)) @ prompt.task_memory
-        causal = torch.triu(torch.ones(T, T, dtype=torch.bool, device=ids.device), diagonal=1)
-        h = self.decoder(
-            x, prompt.memory, tgt_mask=causal, memory_key_padding_mask=prompt.pad, tgt_is_causal=True
-        )
-        return self.dec_norm(h)
-
-    def log_probs(self, hidden: torch.Tensor, prompt: _Prompt) -> torch.Tensor:
-        """(B, T, V) float32 log-probabilities of the next token after each decoder state (B, T, d)."""
-        logits = (hidden @ self.embed.weight.T).float()
-        if not self.copy:
-            return F.log_softmax(logits, -1)
-        # pointer-generator: attend over the task tokens, then mix "generate" with "copy that token"
-        keys = self.copy_key(prompt.task_memory)
-        scores = (self.copy_query(hidden) @ keys.transpose(1, 2)).float() / keys.shape[-1] ** 0.5
-        attn = scores.masked_fill(prompt.task_pad[:, None, :], float("-inf")).softmax(-1)  # (B, T, Lt)
-        context = attn.to(prompt.task_memory.dtype) @ prompt.task_memory
-        p_gen = torch.sigmoid(self.copy_gate(torch.cat([hidden, context], -1)).float())  # (B, T, 1)
-        probs = F.softmax(logits, -1) * p_gen
-        index = prompt.task_ids[:, None, :].expand(-1, hidden.shape[1], -1)
-        probs = probs.scatter_add(2, index, attn * (1 - p_gen))
-        return probs.clamp_min(1e-12).log()
-
-
-@dataclass(frozen=True)
-class _Prompt:
-    """The encoded prompt: memory (B, M, d) with padding mask (B, M); the task part separately."""
-
-    memory: torch.Tensor
-    pad: torch.Tensor
-    task_memory: torch.Tensor
-    """(B, Lt, d) the task tokens' encoder states (the copy mechanism's keys and values)."""
-    task_ids: torch.Tensor
-    """(B, Lt) their WordPiece ids (what copying emits)."""
-    task_pad: torch.Tensor
-
-    def select(self, index: torch.Tensor) -> _Prompt:
-        """The prompt of the given rows."""
-        return _Prompt(*(getattr(self, f.name)[index] for f in fields(self)))
-
-
 class BuiltinLFP:
     """The built-in LFP (see the module docstring); implements ``vlasteer.language_policy.LanguagePolicy``."""
 
@@ -299,12 +181,12 @@ class BuiltinLFP:
         self._device = torch.device(device)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(self.config.seed)
-            self.net = _Net(self.config, self.tokenizer.vocab_size)
+            self.net = BuiltinNet(self.config, self.tokenizer.vocab_size)
         self.net.to(self._device).eval()
         banned = torch.zeros(self.tokenizer.vocab_size, dtype=torch.bool)
         banned[self.tokenizer.banned_ids] = True
         self._banned = banned.to(self._device)
-        self._shared: tuple[dict[bytes, int], _Prompt] | None = None  # see _shared_memory
+        self._shared: tuple[dict[bytes, int], Prompt] | None = None  # see _shared_memory
 
     # -- the LanguagePolicy contract --------------------------------------------------------------
 
@@ -450,7 +332,7 @@ class BuiltinLFP:
 
     # -- internals ---------------------------------------------------------------------------------
 
-    def _shared_memory(self, agent: np.ndarray, wrist: np.ndarray, tasks: list[str]) -> _Prompt:
+    def _shared_memory(self, agent: np.ndarray, wrist: np.ndarray, tasks: list[str]) -> Prompt:
         """The prompt ``features`` just encoded when these rows are among its rows, else a fresh encoding.
 
         A steered episode starts with the gate's ``features(o_0)`` and then ``generate(o_0)`` on the
@@ -466,7 +348,7 @@ class BuiltinLFP:
                 return shared[1].select(torch.tensor([index[k] for k in keys], device=self._device))
         return self._memory(agent, wrist, tasks)
 
-    def _memory(self, agent: np.ndarray, wrist: np.ndarray, tasks: list[str]) -> _Prompt:
+    def _memory(self, agent: np.ndarray, wrist: np.ndarray, tasks: list[str]) -> Prompt:
         ids = self.tokenizer.encode([clean_line(t) for t in tasks], self.config.max_task_tokens)
         L = max(1, max(len(x) for x in ids))
         task = torch.full((len(ids), L), self.tokenizer.pad_id, dtype=torch.long)

@@ -33,8 +33,8 @@ import torch
 from torch.nn import functional as F
 
 if TYPE_CHECKING:
-    from vlasteer.lfps.builtin import _Net
-    from vlasteer.lfps.builtin import _Prompt
+    from vlasteer.lfps.builtin_net import BuiltinNet
+    from vlasteer.lfps.builtin_net import Prompt
 
 
 @dataclass(frozen=True)
@@ -49,8 +49,8 @@ class Decoded:
 
 
 def greedy(
-    net: _Net,
-    prompt: _Prompt,
+    net: BuiltinNet,
+    prompt: Prompt,
     *,
     bos_id: int,
     eos_id: int,
@@ -145,7 +145,7 @@ def _cached(net, prompt, bos_id, eos_id, banned, max_tokens, margins) -> Decoded
     for t in range(max_tokens):
         b = len(rows)
         x = net.embed(tok)[:, None] + net.dec_pos[t]
-        if net.copy:  # as in _Net.decode: a word said before also enters as the task's encoder state
+        if net.copy:  # as in BuiltinNet.decode: a word said before also enters as the task's encoder state
             match = tok[:, None, None].eq(prompt.task_ids[:, None, :]) & ~prompt.task_pad[:, None, :]
             match = match.to(x.dtype)
             x = x + (match / match.sum(-1, keepdim=True).clamp_min(1)) @ prompt.task_memory

@@ -1,0 +1,138 @@
+"""The built-in LFP's network: two CNN view encoders, a transformer encoder over the prompt, a decoder.
+
+See ``lfps/builtin.py`` for the architecture and the ``LanguagePolicy`` around it, and
+``lfps/builtin_decoder.py`` for greedy decoding. The module and parameter names here are the
+checkpoint's state-dict keys: renaming one breaks loading saved LFPs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from dataclasses import fields
+from typing import TYPE_CHECKING
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+if TYPE_CHECKING:
+    from vlasteer.lfps.builtin import BuiltinLFPConfig
+
+
+class ViewEncoder(nn.Module):
+    """(B, S, S, 3) uint8 -> (B, 16, d): a strided CNN pooled to a 4 x 4 grid of tokens."""
+
+    def __init__(self, d: int, image_size: int) -> None:
+        super().__init__()
+        self.image_size = image_size
+        self.net = nn.Sequential(
+            nn.Conv2d(3, 32, 5, stride=2, padding=2),
+            nn.GELU(),
+            nn.Conv2d(32, 64, 3, stride=2, padding=1),
+            nn.GELU(),
+            nn.Conv2d(64, 128, 3, stride=2, padding=1),
+            nn.GELU(),
+            nn.Conv2d(128, d, 3, stride=2, padding=1),
+            nn.AdaptiveAvgPool2d(4),
+        )
+        self.pos = nn.Parameter(torch.randn(16, d) * 0.02)
+        self.norm = nn.LayerNorm(d)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        x = images.permute(0, 3, 1, 2).float().div(255.0).sub(0.5).div(0.25)
+        if x.shape[-2:] != (self.image_size, self.image_size):
+            x = F.interpolate(
+                x, size=(self.image_size,) * 2, mode="bilinear", antialias=True, align_corners=False
+            )
+        tokens = self.net(x).flatten(2).transpose(1, 2)  # (B, 16, d)
+        return self.norm(tokens + self.pos)
+
+
+class BuiltinNet(nn.Module):
+    def __init__(self, cfg: BuiltinLFPConfig, vocab_size: int) -> None:
+        super().__init__()
+        d = cfg.d_model
+        self.agent = ViewEncoder(d, cfg.image_size)
+        self.wrist = ViewEncoder(d, cfg.image_size)
+        self.embed = nn.Embedding(vocab_size, d)
+        nn.init.normal_(self.embed.weight, std=0.02)
+        self.task_pos = nn.Parameter(torch.randn(cfg.max_task_tokens, d) * 0.02)
+        self.dec_pos = nn.Parameter(torch.randn(cfg.max_target_tokens + 1, d) * 0.02)
+        self.segment = nn.Embedding(3, d)  # agent, wrist, task
+        enc_layer = nn.TransformerEncoderLayer(
+            d, cfg.num_heads, cfg.ff_dim, cfg.dropout, activation="gelu", batch_first=True, norm_first=True
+        )
+        self.encoder = nn.TransformerEncoder(enc_layer, cfg.encoder_layers, enable_nested_tensor=False)
+        self.enc_norm = nn.LayerNorm(d)
+        dec_layer = nn.TransformerDecoderLayer(
+            d, cfg.num_heads, cfg.ff_dim, cfg.dropout, activation="gelu", batch_first=True, norm_first=True
+        )
+        self.decoder = nn.TransformerDecoder(dec_layer, cfg.decoder_layers)
+        self.dec_norm = nn.LayerNorm(d)
+        self.copy = cfg.copy
+        if cfg.copy:
+            self.copy_query = nn.Linear(d, d)
+            self.copy_key = nn.Linear(d, d)
+            self.copy_gate = nn.Linear(2 * d, 1)
+
+    def encode(
+        self, agent: torch.Tensor, wrist: torch.Tensor, task_ids: torch.Tensor, task_pad: torch.Tensor
+    ) -> Prompt:
+        a = self.agent(agent) + self.segment.weight[0]
+        w = self.wrist(wrist) + self.segment.weight[1]
+        t = self.embed(task_ids) + self.task_pos[: task_ids.shape[1]] + self.segment.weight[2]
+        x = torch.cat([a, w, t], dim=1)
+        n_img = a.shape[1] + w.shape[1]
+        pad = torch.cat([torch.zeros(a.shape[0], n_img, dtype=torch.bool, device=x.device), task_pad], 1)
+        memory = self.enc_norm(self.encoder(x, src_key_padding_mask=pad))
+        return Prompt(memory, pad, memory[:, n_img:], task_ids, task_pad)
+
+    def decode(self, prompt: Prompt, ids: torch.Tensor) -> torch.Tensor:
+        """Decoder hidden states (B, T, d) after the final LayerNorm, for input token ids (B, T)."""
+        T = ids.shape[1]
+        x = self.embed(ids) + self.dec_pos[:T]
+        if self.copy:
+            # A word said before also enters as the task's encoder state wherever the task holds it.
+            # A copied word the LFP never said in training has an untrained embedding; its task
+            # state (a colour slot, an object slot) still tells the decoder where it is in the line.
+            match = ids[:, :, None].eq(prompt.task_ids[:, None, :]) & ~prompt.task_pad[:, None, :]
+            match = match.to(x.dtype)
+            x = x + (match / match.sum(-1, keepdim=True).clamp_min(1)) @ prompt.task_memory
+        causal = torch.triu(torch.ones(T, T, dtype=torch.bool, device=ids.device), diagonal=1)
+        h = self.decoder(
+            x, prompt.memory, tgt_mask=causal, memory_key_padding_mask=prompt.pad, tgt_is_causal=True
+        )
+        return self.dec_norm(h)
+
+    def log_probs(self, hidden: torch.Tensor, prompt: Prompt) -> torch.Tensor:
+        """(B, T, V) float32 log-probabilities of the next token after each decoder state (B, T, d)."""
+        logits = (hidden @ self.embed.weight.T).float()
+        if not self.copy:
+            return F.log_softmax(logits, -1)
+        # pointer-generator: attend over the task tokens, then mix "generate" with "copy that token"
+        keys = self.copy_key(prompt.task_memory)
+        scores = (self.copy_query(hidden) @ keys.transpose(1, 2)).float() / keys.shape[-1] ** 0.5
+        attn = scores.masked_fill(prompt.task_pad[:, None, :], float("-inf")).softmax(-1)  # (B, T, Lt)
+        context = attn.to(prompt.task_memory.dtype) @ prompt.task_memory
+        p_gen = torch.sigmoid(self.copy_gate(torch.cat([hidden, context], -1)).float())  # (B, T, 1)
+        probs = F.softmax(logits, -1) * p_gen
+        index = prompt.task_ids[:, None, :].expand(-1, hidden.shape[1], -1)
+        probs = probs.scatter_add(2, index, attn * (1 - p_gen))
+        return probs.clamp_min(1e-12).log()
+
+
+@dataclass(frozen=True)
+class Prompt:
+    """The encoded prompt: memory (B, M, d) with padding mask (B, M); the task part separately."""
+
+    memory: torch.Tensor
+    pad: torch.Tensor
+    task_memory: torch.Tensor
+    """(B, Lt, d) the task tokens' encoder states (the copy mechanism's keys and values)."""
+    task_ids: torch.Tensor
+    """(B, Lt) their WordPiece ids (what copying emits)."""
+    task_pad: torch.Tensor
+
+    def select(self, index: torch.Tensor) -> Prompt:
+        """The prompt of the given rows."""
+        return Prompt(*(getattr(self, f.name)[index] for f in fields(self)))
