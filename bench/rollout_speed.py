@@ -378,6 +378,33 @@ class Unsplit:
         self.inner.shutdown()
 
 
+def unit_cpu_seconds(jobs, workers: int) -> list[float]:
+    """CPU seconds of each unit ``run_jobs`` cuts for ``workers`` workers, each run in this process.
+
+    CPU time does not depend on what else the machine runs, so this measures how evenly the split
+    shares the work out even on a loaded machine: with one unit per worker, the best wall-time
+    speed-up over one worker is sum / max of these.
+    """
+    from vlasteer.rollouts.executor import InProcessExecutor
+    from vlasteer.rollouts.executor import run_jobs
+
+    class Timed(InProcessExecutor):
+        def __init__(self) -> None:
+            self.workers = workers
+            self.seconds: list[float] = []
+
+        def imap(self, units):
+            for unit in units:
+                t0 = time.process_time()
+                out = super().map([unit])[0]
+                self.seconds.append(time.process_time() - t0)
+                yield len(self.seconds) - 1, out
+
+    ex = Timed()
+    run_jobs(ex, jobs, progress=False)
+    return ex.seconds
+
+
 def executor_scaling(cfg: BenchConfig) -> dict[str, Any]:
     import tempfile
 
@@ -433,6 +460,12 @@ def executor_scaling(cfg: BenchConfig) -> dict[str, Any]:
                     f"{kind:>9} x{workers}: {episodes / wall:6.2f} episodes/s ({wall:6.1f} s after {t1 - t0:5.1f} s of start-up)",
                     flush=True,
                 )
+        units = unit_cpu_seconds(jobs, 2)
+        print(
+            f"CPU seconds of the 2-worker split's units, each run in-process: {[round(u, 1) for u in units]}"
+            f" (best 2-worker speed-up {sum(units) / max(units):.2f}x; the old split: one unit, 1.00x)",
+            flush=True,
+        )
     rates = {k: episodes / statistics.median(v) for k, v in walls.items()}
     cold = {
         k: episodes / statistics.median([w + s for w, s in zip(walls[k], starts[k], strict=True)])
@@ -458,6 +491,8 @@ def executor_scaling(cfg: BenchConfig) -> dict[str, Any]:
         "two_over_one_worker": scaling,
         "two_over_one_worker_with_start_up": scaling_cold,
         "identical_results": identical,
+        "unit_cpu_s_two_workers": units,
+        "best_two_worker_speedup_from_unit_cpu": sum(units) / max(units),
         "success": float(np.mean([e[1] for rs in reference for e in rs])),
     }
 
