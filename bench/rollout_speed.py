@@ -386,6 +386,7 @@ def unit_cpu_seconds(jobs, workers: int) -> list[float]:
     speed-up over one worker is sum / max of these.
     """
     from vlasteer.rollouts.executor import InProcessExecutor
+    from vlasteer.rollouts.executor import run_job
     from vlasteer.rollouts.executor import run_jobs
 
     class Timed(InProcessExecutor):
@@ -396,7 +397,7 @@ def unit_cpu_seconds(jobs, workers: int) -> list[float]:
         def imap(self, units):
             for unit in units:
                 t0 = time.process_time()
-                out = super().map([unit])[0]
+                out = run_job(unit)
                 self.seconds.append(time.process_time() - t0)
                 yield len(self.seconds) - 1, out
 
