@@ -17,7 +17,9 @@ Architecture (an encoder-decoder miniature of a VLM):
   learned attention, not string matching: which task word to copy, and when, comes from the images
   and the decoder state.
 
-Decoding is greedy, starts from ``[CLS]``, emits at least one token and stops at ``[SEP]``.
+The network is in ``lfps/builtin_net.py``. Decoding is greedy, starts from ``[CLS]``, emits at least one token and stops each row at its ``[SEP]``.
+It is incremental, with a key/value cache (``lfps/builtin_decoder.py``): token-identical to decoding
+the whole prefix at every token, up to float near-ties, and several times faster on long lines.
 
 The output vocabulary is the whole WordPiece vocabulary, not restricted: RFT targets come from
 paraphrases that SFT never saw, and a restricted vocabulary could not say them. At decoding time only
@@ -31,6 +33,7 @@ the Qwen3-VL backend's last prompt token. The tokenizer is uncased, so generated
 
 from __future__ import annotations
 
+import hashlib
 import shutil
 from collections.abc import Mapping
 from collections.abc import Sequence
@@ -55,6 +58,10 @@ from vlasteer.language_policy import clean_line
 from vlasteer.language_policy import fit
 from vlasteer.language_policy import read_manifest
 from vlasteer.language_policy import write_manifest
+from vlasteer.lfps.builtin_decoder import Decoded
+from vlasteer.lfps.builtin_decoder import greedy
+from vlasteer.lfps.builtin_net import BuiltinNet
+from vlasteer.lfps.builtin_net import Prompt
 
 BACKEND = "builtin"
 TOKENIZER_FILE = "tokenizer.json"
@@ -158,121 +165,6 @@ class WordPiece:
         return self._tok.decode(list(ids), skip_special_tokens=True)
 
 
-class _ViewEncoder(nn.Module):
-    """(B, S, S, 3) uint8 -> (B, 16, d): a strided CNN pooled to a 4 x 4 grid of tokens."""
-
-    def __init__(self, d: int, image_size: int) -> None:
-        super().__init__()
-        self.image_size = image_size
-        self.net = nn.Sequential(
-            nn.Conv2d(3, 32, 5, stride=2, padding=2),
-            nn.GELU(),
-            nn.Conv2d(32, 64, 3, stride=2, padding=1),
-            nn.GELU(),
-            nn.Conv2d(64, 128, 3, stride=2, padding=1),
-            nn.GELU(),
-            nn.Conv2d(128, d, 3, stride=2, padding=1),
-            nn.AdaptiveAvgPool2d(4),
-        )
-        self.pos = nn.Parameter(torch.randn(16, d) * 0.02)
-        self.norm = nn.LayerNorm(d)
-
-    def forward(self, images: torch.Tensor) -> torch.Tensor:
-        x = images.permute(0, 3, 1, 2).float().div(255.0).sub(0.5).div(0.25)
-        if x.shape[-2:] != (self.image_size, self.image_size):
-            x = F.interpolate(
-                x, size=(self.image_size,) * 2, mode="bilinear", antialias=True, align_corners=False
-            )
-        tokens = self.net(x).flatten(2).transpose(1, 2)  # (B, 16, d)
-        return self.norm(tokens + self.pos)
-
-
-class _Net(nn.Module):
-    def __init__(self, cfg: BuiltinLFPConfig, vocab_size: int) -> None:
-        super().__init__()
-        d = cfg.d_model
-        self.agent = _ViewEncoder(d, cfg.image_size)
-        self.wrist = _ViewEncoder(d, cfg.image_size)
-        self.embed = nn.Embedding(vocab_size, d)
-        nn.init.normal_(self.embed.weight, std=0.02)
-        self.task_pos = nn.Parameter(torch.randn(cfg.max_task_tokens, d) * 0.02)
-        self.dec_pos = nn.Parameter(torch.randn(cfg.max_target_tokens + 1, d) * 0.02)
-        self.segment = nn.Embedding(3, d)  # agent, wrist, task
-        enc_layer = nn.TransformerEncoderLayer(
-            d, cfg.num_heads, cfg.ff_dim, cfg.dropout, activation="gelu", batch_first=True, norm_first=True
-        )
-        self.encoder = nn.TransformerEncoder(enc_layer, cfg.encoder_layers, enable_nested_tensor=False)
-        self.enc_norm = nn.LayerNorm(d)
-        dec_layer = nn.TransformerDecoderLayer(
-            d, cfg.num_heads, cfg.ff_dim, cfg.dropout, activation="gelu", batch_first=True, norm_first=True
-        )
-        self.decoder = nn.TransformerDecoder(dec_layer, cfg.decoder_layers)
-        self.dec_norm = nn.LayerNorm(d)
-        self.copy = cfg.copy
-        if cfg.copy:
-            self.copy_query = nn.Linear(d, d)
-            self.copy_key = nn.Linear(d, d)
-            self.copy_gate = nn.Linear(2 * d, 1)
-
-    def encode(
-        self, agent: torch.Tensor, wrist: torch.Tensor, task_ids: torch.Tensor, task_pad: torch.Tensor
-    ) -> _Prompt:
-        a = self.agent(agent) + self.segment.weight[0]
-        w = self.wrist(wrist) + self.segment.weight[1]
-        t = self.embed(task_ids) + self.task_pos[: task_ids.shape[1]] + self.segment.weight[2]
-        x = torch.cat([a, w, t], dim=1)
-        n_img = a.shape[1] + w.shape[1]
-        pad = torch.cat([torch.zeros(a.shape[0], n_img, dtype=torch.bool, device=x.device), task_pad], 1)
-        memory = self.enc_norm(self.encoder(x, src_key_padding_mask=pad))
-        return _Prompt(memory, pad, memory[:, n_img:], task_ids, task_pad)
-
-    def decode(self, prompt: _Prompt, ids: torch.Tensor) -> torch.Tensor:
-        """Decoder hidden states (B, T, d) after the final LayerNorm, for input token ids (B, T)."""
-        T = ids.shape[1]
-        x = self.embed(ids) + self.dec_pos[:T]
-        if self.copy:
-            # A word said before also enters as the task's encoder state wherever the task holds it.
-            # A copied word the LFP never said in training has an untrained embedding; its task
-            # state (a colour slot, an object slot) still tells the decoder where it is in the line.
-            match = ids[:, :, None].eq(prompt.task_ids[:, None, :]) & ~prompt.task_pad[:, None, :]
-            match = match.to(x.dtype)
-            x = x + (match / match.sum(-1, keepdim=True).clamp_min(1)) @ prompt.task_memory
-        causal = torch.triu(torch.ones(T, T, dtype=torch.bool, device=ids.device), diagonal=1)
-        h = self.decoder(
-            x, prompt.memory, tgt_mask=causal, memory_key_padding_mask=prompt.pad, tgt_is_causal=True
-        )
-        return self.dec_norm(h)
-
-    def log_probs(self, hidden: torch.Tensor, prompt: _Prompt) -> torch.Tensor:
-        """(B, T, V) float32 log-probabilities of the next token after each decoder state (B, T, d)."""
-        logits = (hidden @ self.embed.weight.T).float()
-        if not self.copy:
-            return F.log_softmax(logits, -1)
-        # pointer-generator: attend over the task tokens, then mix "generate" with "copy that token"
-        keys = self.copy_key(prompt.task_memory)
-        scores = (self.copy_query(hidden) @ keys.transpose(1, 2)).float() / keys.shape[-1] ** 0.5
-        attn = scores.masked_fill(prompt.task_pad[:, None, :], float("-inf")).softmax(-1)  # (B, T, Lt)
-        context = attn.to(prompt.task_memory.dtype) @ prompt.task_memory
-        p_gen = torch.sigmoid(self.copy_gate(torch.cat([hidden, context], -1)).float())  # (B, T, 1)
-        probs = F.softmax(logits, -1) * p_gen
-        index = prompt.task_ids[:, None, :].expand(-1, hidden.shape[1], -1)
-        probs = probs.scatter_add(2, index, attn * (1 - p_gen))
-        return probs.clamp_min(1e-12).log()
-
-
-@dataclass(frozen=True)
-class _Prompt:
-    """The encoded prompt: memory (B, M, d) with padding mask (B, M); the task part separately."""
-
-    memory: torch.Tensor
-    pad: torch.Tensor
-    task_memory: torch.Tensor
-    """(B, Lt, d) the task tokens' encoder states (the copy mechanism's keys and values)."""
-    task_ids: torch.Tensor
-    """(B, Lt) their WordPiece ids (what copying emits)."""
-    task_pad: torch.Tensor
-
-
 class BuiltinLFP:
     """The built-in LFP (see the module docstring); implements ``vlasteer.language_policy.LanguagePolicy``."""
 
@@ -289,11 +181,12 @@ class BuiltinLFP:
         self._device = torch.device(device)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(self.config.seed)
-            self.net = _Net(self.config, self.tokenizer.vocab_size)
+            self.net = BuiltinNet(self.config, self.tokenizer.vocab_size)
         self.net.to(self._device).eval()
         banned = torch.zeros(self.tokenizer.vocab_size, dtype=torch.bool)
         banned[self.tokenizer.banned_ids] = True
         self._banned = banned.to(self._device)
+        self._shared: tuple[dict[bytes, int], Prompt] | None = None  # see _shared_memory
 
     # -- the LanguagePolicy contract --------------------------------------------------------------
 
@@ -306,12 +199,42 @@ class BuiltinLFP:
         return self._device
 
     def generate(self, observations: Observation, tasks: Sequence[str]) -> list[str]:
+        tok = self.tokenizer
+        return [clean_line(tok.decode(row)) for row in self.decode_tokens(observations, tasks).tokens]
+
+    def decode_tokens(
+        self,
+        observations: Observation,
+        tasks: Sequence[str],
+        *,
+        kv_cache: bool = True,
+        margins: bool = False,
+    ) -> Decoded:
+        """Greedy token ids per row (what ``generate`` detokenises); see ``lfps/builtin_decoder.py``.
+
+        ``kv_cache=False`` is the uncached reference decoder, kept for the equality test and the
+        speed benchmark; ``margins=True`` also records each step's lead of the chosen token.
+        """
         agent, wrist, tasks = check_inputs(observations, tasks)
-        out: list[str] = []
-        for s in range(0, len(tasks), self.config.inference_batch_size):
-            e = s + self.config.inference_batch_size
-            out += self._generate(agent[s:e], wrist[s:e], tasks[s:e])
-        return out
+        tokens: list[list[int]] = []
+        lead: list[list[float]] = []
+        with torch.inference_mode():
+            for s in range(0, len(tasks), self.config.inference_batch_size):
+                e = s + self.config.inference_batch_size
+                part = greedy(
+                    self.net,
+                    self._shared_memory(agent[s:e], wrist[s:e], tasks[s:e]),
+                    bos_id=self.tokenizer.bos_id,
+                    eos_id=self.tokenizer.eos_id,
+                    banned=self._banned,
+                    max_tokens=self.config.max_target_tokens,
+                    kv_cache=kv_cache,
+                    margins=margins,
+                )
+                tokens += part.tokens
+                lead += part.margins or []
+        self._shared = None
+        return Decoded(tokens, lead if margins else None)
 
     def features(self, observations: Observation, tasks: Sequence[str]) -> np.ndarray:
         agent, wrist, tasks = check_inputs(observations, tasks)
@@ -320,6 +243,9 @@ class BuiltinLFP:
             for s in range(0, len(tasks), self.config.inference_batch_size):
                 e = s + self.config.inference_batch_size
                 prompt = self._memory(agent[s:e], wrist[s:e], tasks[s:e])
+                if len(tasks) <= self.config.inference_batch_size:
+                    keys = _row_keys(agent, wrist, tasks)
+                    self._shared = ({k: i for i, k in enumerate(keys)}, prompt)
                 bos = torch.full((prompt.memory.shape[0], 1), self.tokenizer.bos_id, device=self._device)
                 h = self.net.decode(prompt, bos)[:, 0]
                 parts.append(h.float().cpu().numpy())
@@ -372,12 +298,14 @@ class BuiltinLFP:
         return [p for p in self.net.parameters() if p.requires_grad]
 
     def set_training(self, training: bool) -> None:
+        self._shared = None
         self.net.train(training)
 
     def trainable_state(self) -> dict[str, torch.Tensor]:
         return dict(self.net.state_dict())
 
     def load_trainable_state(self, state: Mapping[str, torch.Tensor]) -> None:
+        self._shared = None
         self.net.load_state_dict(dict(state))
 
     def loss(
@@ -404,7 +332,23 @@ class BuiltinLFP:
 
     # -- internals ---------------------------------------------------------------------------------
 
-    def _memory(self, agent: np.ndarray, wrist: np.ndarray, tasks: list[str]) -> _Prompt:
+    def _shared_memory(self, agent: np.ndarray, wrist: np.ndarray, tasks: list[str]) -> Prompt:
+        """The prompt ``features`` just encoded when these rows are among its rows, else a fresh encoding.
+
+        A steered episode starts with the gate's ``features(o_0)`` and then ``generate(o_0)`` on the
+        rows it steers: the same images and tasks, so the image encoders need not run twice. The
+        match is on the rows' contents (a digest of both images and the task), and the shared
+        encoding lives only until the next ``generate`` or any change of weights.
+        """
+        shared = self._shared
+        if shared is not None:
+            index = shared[0]
+            keys = _row_keys(agent, wrist, tasks)
+            if all(k in index for k in keys):
+                return shared[1].select(torch.tensor([index[k] for k in keys], device=self._device))
+        return self._memory(agent, wrist, tasks)
+
+    def _memory(self, agent: np.ndarray, wrist: np.ndarray, tasks: list[str]) -> Prompt:
         ids = self.tokenizer.encode([clean_line(t) for t in tasks], self.config.max_task_tokens)
         L = max(1, max(len(x) for x in ids))
         task = torch.full((len(ids), L), self.tokenizer.pad_id, dtype=torch.long)
@@ -419,27 +363,15 @@ class BuiltinLFP:
             task_pad.to(self._device),
         )
 
-    def _generate(self, agent: np.ndarray, wrist: np.ndarray, tasks: list[str]) -> list[str]:
-        tok = self.tokenizer
-        with torch.inference_mode():
-            prompt = self._memory(agent, wrist, tasks)
-            B = prompt.memory.shape[0]
-            ids = torch.full((B, 1), tok.bos_id, dtype=torch.long, device=self._device)
-            finished = torch.zeros(B, dtype=torch.bool, device=self._device)
-            for t in range(self.config.max_target_tokens):
-                h = self.net.decode(prompt, ids)[:, -1:]
-                logits = self.net.log_probs(h, prompt)[:, 0].masked_fill(self._banned, float("-inf"))
-                if t == 0:  # an empty line is never a useful prompt for the VLA
-                    logits[:, tok.eos_id] = float("-inf")
-                nxt = logits.argmax(-1)
-                nxt = torch.where(finished, torch.full_like(nxt, tok.eos_id), nxt)
-                ids = torch.cat([ids, nxt[:, None]], 1)
-                finished |= nxt.eq(tok.eos_id)
-                if bool(finished.all()):
-                    break
-        out = []
-        for row in ids[:, 1:].tolist():
-            if tok.eos_id in row:
-                row = row[: row.index(tok.eos_id)]
-            out.append(clean_line(tok.decode(row)))
-        return out
+
+def _row_keys(agent: np.ndarray, wrist: np.ndarray, tasks: Sequence[str]) -> list[bytes]:
+    """A digest of each row's images (shape and pixels) and task."""
+    keys = []
+    for i, task in enumerate(tasks):
+        h = hashlib.blake2b(digest_size=16)
+        for image in (agent[i], wrist[i]):
+            h.update(repr(image.shape).encode())
+            h.update(np.ascontiguousarray(image).data)
+        h.update(task.encode())
+        keys.append(h.digest())
+    return keys
