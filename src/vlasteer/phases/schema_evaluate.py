@@ -12,9 +12,7 @@ from typing import Any
 
 from vlasteer.errors import ConfigError
 from vlasteer.errors import check_name
-
-METHODS = ("vla", "vla_sft", "base", "sft", "rft", "cp", "nr")
-"""Evaluated methods: π^VLA, π^VLA-SFT, π^Base (untuned LFP), π^SFT, π^RFT (ψ ≥ 0), π^CP (ψ ≥ q̂), π^NR."""
+from vlasteer.methods import NAMES as METHODS
 
 
 def _positive(obj: Any, *names: str) -> None:
