@@ -263,7 +263,9 @@ def test_refused_episodes_are_the_vlas_stored_once_and_give_the_e1_table_of_a_re
     run: Path = quick_run["run"]
     parts = list((run / "store" / "episodes").glob("*.parquet"))
     eps = pd.concat([pd.read_parquet(p) for p in parts])
-    gated = eps[eps["job"].str.match(r"eval/(rft|cp)/")]
+    compose = load_snapshot(run / "config.json").evaluate.compose_tasks
+    # the main combinations' gated jobs (Compose has no NR episodes to read ψ from: it runs whole)
+    gated = eps[eps["job"].str.match(r"eval/(rft|cp)/") & ~eps["task"].isin(list(compose))]
     copies = gated[gated["meta"].map(lambda m: "reused_from" in json.loads(m))]
     refused = gated[gated["gate"] == False]  # noqa: E712 (pandas column comparison)
     assert len(refused) > 0, "the quick run's gates refused nothing: the test would prove nothing"
