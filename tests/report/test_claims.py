@@ -50,7 +50,9 @@ def test_a_true_effect_is_held_and_a_reversed_one_contradicted() -> None:
 def test_a_null_effect_is_not_resolved_in_at_least_90_percent_of_draws() -> None:
     rng = np.random.default_rng(2)
     got = [verdict_of(e1_run(rng, 0.5, 0.5), "Q1-id-vla") for _ in range(200)]
-    assert got.count(NOT_RESOLVED) >= 180, {v: got.count(v) for v in set(got)}  # 95 % intervals: ~190 expected
+    assert got.count(NOT_RESOLVED) >= 180, {
+        v: got.count(v) for v in set(got)
+    }  # 95 % intervals: ~190 expected
 
 
 def test_small_samples_use_the_bootstrap_and_say_so() -> None:
