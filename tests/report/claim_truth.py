@@ -107,9 +107,11 @@ def expected(exps, scaling_margin=0.05, fpr_margin=0.05):
         pts = sorted(e4.series["alpha_sweep"], key=lambda p: p["alpha"])
         means = [p["fpr_mean"] for p in pts]
         rising = all(b > a for a, b in itertools.pairwise(means))  # ρ = 1 when strictly rising
-        above = any(p["fpr_mean"] > p["alpha"] + p["fpr_margin"] for p in pts)
+        bound = [p["alpha"] + fpr_margin for p in pts]
+        above = any(p["fpr_mean"] - p["fpr_margin"] > x for p, x in zip(pts, bound, strict=True))
+        within = all(p["fpr_mean"] + p["fpr_margin"] <= x for p, x in zip(pts, bound, strict=True))
         assert rising or above, "claim_truth handles only sweeps that rise strictly or cross the bound"
-        out["Q2-track"] = "contradicted" if above else "held"
+        out["Q2-track"] = "contradicted" if above else "held" if within else "not resolved"
     e5 = exps.get("E5")
     if e5 is not None:
         recs = e5.series.get("episodes", [])

@@ -256,10 +256,10 @@ def _spearman(x: list[float], y: list[float]) -> float:
 def q2_tracks_alpha(exps: Mapping[str, Experiment]) -> Claim:
     statement = "Empirical FPR tracks the target α across the sweep (the reliability diagram)."
     rule = (
-        "α sweep split by combination; per α the FPR against α + its one-sided 95 % binomial margin over the "
-        "harmful combinations (vlasteer.stats.calibration): contradicted if ρ < 0.5 or some FPR is above "
-        "α + margin (more than a correct gate shows on that many combinations), held if FPR rises with α "
-        "(Spearman ρ ≥ 0.8) and none is above, else not resolved"
+        "α sweep split by combination; per α the FPR ± its one-sided 95 % binomial margin over the harmful "
+        f"combinations (vlasteer.stats.calibration) against α + δ (δ = {100 * FPR_MARGIN:g} pp): held if FPR "
+        "rises with α (Spearman ρ ≥ 0.8) and every FPR + margin is at most α + δ; contradicted if ρ < 0.5 or "
+        "some FPR − margin is above α + δ; else not resolved"
     )
     exp = exps.get("E4")
     points = [p for p in data.alpha_sweep(exp) if math.isfinite(p.fpr_mean) and math.isfinite(p.fpr_margin)]
@@ -267,20 +267,19 @@ def q2_tracks_alpha(exps: Mapping[str, Experiment]) -> Claim:
         why = _absent(exps, "E4", "grouped α sweep with at least 3 levels")
         return _not_measured("Q2-track", "Q2", statement, why, rule, ("E4",))
     rho = _spearman([p.alpha for p in points], [p.fpr_mean for p in points])
-    above = [p for p in points if p.fpr_mean > p.alpha + p.fpr_margin]
+    above = [p for p in points if p.fpr_mean - p.fpr_margin > p.alpha + FPR_MARGIN]
+    within = all(p.fpr_mean + p.fpr_margin <= p.alpha + FPR_MARGIN for p in points)
     if rho < 0.5 or above:
         decided = CONTRADICTED
-    elif rho >= 0.8:
+    elif rho >= 0.8 and within:
         decided = HELD
     else:
         decided = NOT_RESOLVED
-    text = ", ".join(
-        f"α={p.alpha:.2f}: {pct(p.fpr_mean)} (α + margin {pct(p.alpha + p.fpr_margin)})" for p in points
-    )
-    evidence = f"Spearman ρ = {rho:.2f}; FPR against the one-sided 95 % bound α + margin: {text}"
+    text = ", ".join(f"α={p.alpha:.2f}: {pct(p.fpr_mean)} ± {pct(p.fpr_margin)}" for p in points)
+    evidence = f"Spearman ρ = {rho:.2f}; FPR ± the one-sided 95 % margin: {text}"
     if above:
-        evidence += "; above it at α = " + ", ".join(f"{p.alpha:.2f}" for p in above)
-    return Claim("Q2-track", "Q2", statement, decided, evidence, rule, ("E4",))
+        evidence += "; above α + δ at α = " + ", ".join(f"{p.alpha:.2f}" for p in above)
+    return Claim("Q2-track", "Q2", statement, decided, evidence, rule, ("E4",), margin=FPR_MARGIN)
 
 
 VARIANT_NAMES = {
