@@ -62,7 +62,9 @@ def test_sync_waits_for_the_lfp_and_async_does_not(env) -> None:
     assert by["sync"]["total_ms"] > by["vla_only"]["total_ms"] + 20
     assert by["async"]["lfp_ms_off_path"] >= 25  # the worker's generate time is measured off the path
     assert by["async"]["first_steps_on_instruction"] == 2  # the first step never waits
-    assert by["async"]["total_ms"] < by["sync"]["total_ms"]
+    # async never waits for ℓ_t: what it spends on the critical path is the hand-off, not the 30 ms sleep
+    # (compared directly, not through wall-clock totals, which a loaded machine shuffles by tens of ms)
+    assert by["async"]["lfp_ms_critical_path"] < 10
     assert by["vla_only"]["hz_vs_vla_only"] == 1.0
     assert "| sync | fake |" in markdown(rows, "free")
 

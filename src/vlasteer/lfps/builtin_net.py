@@ -9,14 +9,27 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from dataclasses import fields
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import torch
 from torch import nn
 from torch.nn import functional as F
 
-if TYPE_CHECKING:
-    from vlasteer.lfps.builtin import BuiltinLFPConfig
+
+class NetShape(Protocol):
+    """The sizes the network is built from (``lfps.builtin.BuiltinLFPConfig`` is one); named here rather
+    than imported, so the network module does not depend on the policy module that wraps it."""
+
+    d_model: int
+    image_size: int
+    max_task_tokens: int
+    max_target_tokens: int
+    num_heads: int
+    ff_dim: int
+    dropout: float
+    encoder_layers: int
+    decoder_layers: int
+    copy: bool
 
 
 class ViewEncoder(nn.Module):
@@ -49,7 +62,7 @@ class ViewEncoder(nn.Module):
 
 
 class BuiltinNet(nn.Module):
-    def __init__(self, cfg: BuiltinLFPConfig, vocab_size: int) -> None:
+    def __init__(self, cfg: NetShape, vocab_size: int) -> None:
         super().__init__()
         d = cfg.d_model
         self.agent = ViewEncoder(d, cfg.image_size)
