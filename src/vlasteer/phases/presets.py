@@ -157,6 +157,11 @@ class SearchConfig:
     """llm only: the model name."""
     arm: BestArmConfig = field(default_factory=BestArmConfig)
     """Rollout allocation (successive halving M=25, G=8, +75 by default; --search.arm.method lucb)."""
+    sft_arm: bool = False
+    """Beyond the paper (trajectory mode): π^SFT closed loop is one more arm, so where no rewrite replayed
+    open loop beats what π^SFT already does, ℓ* is π^SFT's own behaviour and RFT distils its successful
+    closed-loop rollouts there (the search otherwise compares rewrites with the instruction only, and RFT
+    can end below π^SFT)."""
 
     def __post_init__(self) -> None:
         _positive(self, "candidates", "seed_rollouts")
@@ -178,9 +183,15 @@ class RFTStageConfig:
     """Give up collecting for a (task, context) after this many rounds (a task ℓ* rarely solves)."""
     train: TrainConfig = field(default_factory=lambda: train_preset("builtin", "rft"))
     """Optimisation hyperparameters (from the SFT checkpoint)."""
+    distil: Literal["all", "positive", "lcb"] = "all"
+    """Which searched (task, context)s RFT distils: all (every ℓ*, whatever its Δ̂); positive (Δ̂(ℓ*) > 0, the
+    paper's rule: "we only train on language sequences with positive expected improvement"); lcb (the lower
+    95 % bound Δ̂ − 1.96·s.e. > 0, which also guards against the winner's curse of picking the best of N noisy
+    estimates). A context left out adds no D_RFT rows; with none left, π^RFT is π^SFT."""
 
     def __post_init__(self) -> None:
         _positive(self, "rollouts", "round_size", "max_rounds")
+        check_name("rft.distil rule", self.distil, ("all", "positive", "lcb"))
 
 
 @dataclass(frozen=True)

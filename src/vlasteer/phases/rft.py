@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import shutil
 import sys
 import time
 from collections.abc import Sequence
@@ -33,11 +34,20 @@ from vlasteer.phases.rundir import require
 from vlasteer.phases.rundir import stage_config
 from vlasteer.phases.rundir import stage_seed
 from vlasteer.phases.search import context_id
+from vlasteer.phases.search import sft_closed_loop
 
 
 def sequence_digest(sequence: list[str]) -> str:
     """A short stable name for a language sequence (store job names)."""
     return hashlib.sha1("\n".join(sequence).encode()).hexdigest()[:10]
+
+
+def distilled(entry: dict, rule: str) -> bool:
+    """Whether RFT distils this search result's ℓ* under ``rft.distil`` (all, positive, lcb)."""
+    if rule == "all":
+        return True
+    d, se = entry["delta_hat"], entry.get("delta_se") or 0.0
+    return d > 0 if rule == "positive" else d - 1.96 * se > 0
 
 
 def collect(run: RunDir, prefix: str = "rft") -> dict:
@@ -56,7 +66,24 @@ def collect(run: RunDir, prefix: str = "rft") -> dict:
     want, size = c.rft.rollouts, c.rft.round_size
     first = stage_seed("rft", c.seed)
     rollout = RolloutConfig(progress=False, record_steps=True, rng_seed=c.seed)
-    state = {(e["task"], e["context"]): {"seq": e["best_sequence"], "jobs": []} for e in results["searches"]}
+    kept = [e for e in results["searches"] if distilled(e, c.rft.distil)]
+    for e in results["searches"]:
+        if e not in kept:
+            print(
+                f"rft: {e['task']} @ {e['context']}: ℓ* not distilled (Δ̂ = {e['delta_hat']:+.2f} ± "
+                f"{e.get('delta_se') or 0.0:.2f}, rft.distil = {c.rft.distil})",
+                file=sys.stderr,
+            )
+    state = {}
+    for e in kept:
+        if e.get("best_source") == "sft_closed_loop":
+            # π^SFT's own closed loop won: distil its successful rollouts (expert iteration on π^SFT)
+            source, digest = sft_closed_loop(run)
+        else:
+            # ℓ*'s digest is in the name: a redone search that picks another ℓ* never reuses these
+            source = partial(OpenLoopSequence, tuple(e["best_sequence"]))
+            digest = sequence_digest(e["best_sequence"])
+        state[(e["task"], e["context"])] = {"source": source, "digest": digest, "jobs": []}
     for r in range(c.rft.max_rounds):
         jobs = []
         for (task, context), st in state.items():
@@ -66,11 +93,10 @@ def collect(run: RunDir, prefix: str = "rft") -> dict:
             condition, perturbation = parse_context(context)
             jobs.append(
                 Job(
-                    # ℓ*'s digest is in the name: a redone search that picks another ℓ* never reuses these
-                    name=f"{prefix}/{task}/{context_id(context)}/{sequence_digest(st['seq'])}/round{r}",
+                    name=f"{prefix}/{task}/{context_id(context)}/{st['digest']}/round{r}",
                     env=run.env_factory(),
                     vla=run.vla_factory(),
-                    source=partial(OpenLoopSequence, tuple(st["seq"])),
+                    source=st["source"],
                     specs=tuple(
                         EpisodeSpec(task, condition, first + r * size + i, perturbation) for i in range(size)
                     ),
@@ -120,12 +146,18 @@ def collect(run: RunDir, prefix: str = "rft") -> dict:
                 f"{c.rft.max_rounds} rounds; training on what there is",
                 file=sys.stderr,
             )
-    if not rows:
+    if not rows and kept:
         raise VlasteerError(
             "no rollout of any ℓ* succeeded, so D_RFT is empty; raise rft.max_rounds or rft.round_size"
         )
-    LanguageDataset.from_rows(rows).save(run.dataset("rft"))
-    info = {"rows": len(rows), "pairs": per_pair}
+    if rows:
+        LanguageDataset.from_rows(rows).save(run.dataset("rft"))
+    skipped = [
+        {"task": e["task"], "context": e["context"], "delta_hat": e["delta_hat"]}
+        for e in results["searches"]
+        if e not in kept
+    ]
+    info = {"rows": len(rows), "pairs": per_pair, "distil": c.rft.distil, "not_distilled": skipped}
     write_json(run.path("datasets", "D_rft.json"), info)
     return info
 
@@ -146,6 +178,15 @@ def run_rft(run: RunDir, prefix: str = "rft") -> dict:
         train_steps=c.rft.train.max_steps or 0,
     )
     info = collect(run, prefix)
+    if not info["rows"]:
+        # no ℓ* passed rft.distil: nothing to distil, so π^RFT is π^SFT (the gate decides where it steers)
+        out = run.checkpoint("rft")
+        shutil.rmtree(out, ignore_errors=True)
+        shutil.copytree(require(run.checkpoint("sft"), "sft"), out)
+        info["train"] = {"steps": 0, "copied_from": "sft"}
+        write_json(run.path("datasets", "D_rft.json"), info)
+        run.mark_finished("rft", time.perf_counter() - t0, rows=0, checkpoint=str(out))
+        return info
     summary = train_lfp(
         load_run_dataset(run.root, "rft"),
         run.checkpoint("rft"),

@@ -42,12 +42,15 @@ from vlasteer.phases.presets import parse_context
 from vlasteer.phases.rundir import BASE_OFFSET
 from vlasteer.phases.rundir import RunDir
 from vlasteer.phases.rundir import header
+from vlasteer.phases.rundir import lfp_digest
 from vlasteer.phases.rundir import open_run
 from vlasteer.phases.rundir import require
 from vlasteer.phases.rundir import stage_config
 from vlasteer.phases.rundir import stage_seed
 
 SEED_ROLLOUT_OFFSET = 90_000
+SFT_ARM = "sft_closed_loop"
+"""The arm id of π^SFT run closed loop (``search.sft_arm``): not a fixed sequence but the LFP itself."""
 
 
 def context_id(context: str) -> str:
@@ -177,9 +180,16 @@ def _pull_job(
     condition, perturbation = parse_context(context)
     base_seed = stage_seed("search", run.config.seed)
     offset = BASE_OFFSET if arm == BASE else 0
-    source = TaskInstruction if arm == BASE else partial(OpenLoopSequence, tuple(seqs[arm]))
+    name = f"{prefix}/{'base' if arm == BASE else arm}"
+    if arm == BASE:
+        source = TaskInstruction
+    elif arm == SFT_ARM:
+        source, name = sft_closed_loop(run)
+        name = f"{prefix}/{name}"
+    else:
+        source = partial(OpenLoopSequence, tuple(seqs[arm]))
     return Job(
-        name=f"{prefix}/{'base' if arm == BASE else arm}",
+        name=name,
         env=run.env_factory(),
         vla=run.vla_factory(),
         source=source,
@@ -190,6 +200,20 @@ def _pull_job(
         rollout=RolloutConfig(progress=False, rng_seed=run.config.seed),
         meta={"stage": "search", "arm": arm},
     )
+
+
+def sft_closed_loop(run: RunDir) -> tuple[Any, str]:
+    """π^SFT closed loop as a language source, and a store-job name part that changes with π^SFT."""
+    from vlasteer.phases.factories import closed_loop
+
+    sft = require(run.checkpoint("sft"), "sft")
+    return partial(closed_loop, str(sft), run.config.device), f"{SFT_ARM}-{lfp_digest(sft)}"
+
+
+def arms_of(run: RunDir, cands: dict[str, list[str]]) -> list[str]:
+    """The search's arms: the candidates, plus π^SFT closed loop with ``search.sft_arm`` (trajectory mode)."""
+    c = run.config.search
+    return list(cands) + ([SFT_ARM] if c.sft_arm and c.mode == "trajectory" else [])
 
 
 def is_main_search(run: RunDir) -> bool:
@@ -234,7 +258,7 @@ def run_search(run: RunDir) -> dict[str, Any]:
         cands[(task, context)] = _candidates(run, task, context, seeds[(task, context)], instruction)
         path = _state_path(run, task, context)
         searches[(task, context)] = (
-            load_search(path) if path.is_file() else make_search(c.search.arm, list(cands[(task, context)]))
+            load_search(path) if path.is_file() else make_search(c.search.arm, arms_of(run, cands[(task, context)]))
         )
         prefixes[(task, context)] = _job_prefix(run, task, context)
     bar = tqdm(desc="search rounds", unit="round", disable=not c.progress, dynamic_ncols=True)
@@ -269,12 +293,15 @@ def run_search(run: RunDir) -> dict[str, Any]:
         best = s.best
         est = {e.arm: e for e in s.estimates()}
         condition, perturbation = parse_context(context)
+        # π^SFT's arm has no fixed sequence: its seed rollout's language stands for it where one is shown
+        seq = {**cands[(task, context)], SFT_ARM: seeds[(task, context)]}
         entry = {
             "task": task,
             "context": context,
             "seed_sequence": seeds[(task, context)],
             "best": best,
-            "best_sequence": cands[(task, context)][best],
+            "best_source": "sft_closed_loop" if best == SFT_ARM else "open_loop",
+            "best_sequence": seq[best],
             "delta_hat": est[best].delta_hat,
             "delta_se": est[best].delta_se,
             "base": {"pulls": s.pulls[BASE], "successes": s.successes[BASE]},
@@ -282,7 +309,7 @@ def run_search(run: RunDir) -> dict[str, Any]:
             "candidates": [
                 {
                     "id": e.arm,
-                    "sequence_head": _runs(cands[(task, context)][e.arm]),
+                    "sequence_head": _runs(seq[e.arm]),
                     "pulls": e.pulls,
                     "success": e.mean,
                     "success_se": e.se,
