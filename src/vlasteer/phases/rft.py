@@ -64,7 +64,7 @@ def collect(run: RunDir, prefix: str = "rft") -> dict:
     c = run.config
     results = json.loads(require(run.path("search", "results.json"), "search").read_text())
     want, size = c.rft.rollouts, c.rft.round_size
-    first = stage_seed("rft", c.seed)
+    first = stage_seed("rft", c.seed, c.seed_block)
     rollout = RolloutConfig(progress=False, record_steps=True, rng_seed=c.seed)
     kept = [e for e in results["searches"] if distilled(e, c.rft.distil)]
     for e in results["searches"]:
