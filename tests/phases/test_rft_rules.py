@@ -54,22 +54,40 @@ def test_quick_search_with_the_sft_arm_and_the_lcb_rule(tmp_path: Path) -> None:
 
     torch.set_num_threads(1)
     run = tmp_path / "run"
-    args = ["--preset", "quick", "--run", str(run), "--no-progress", "--search.sft-arm", "--rft.distil", "lcb"]
+    args = [
+        "--preset",
+        "quick",
+        "--run",
+        str(run),
+        "--no-progress",
+        "--search.sft-arm",
+        "--rft.distil",
+        "lcb",
+    ]
     assert pipeline_main([*args, "--stop-after", "rft"]) == 0
     results = json.loads((run / "search" / "results.json").read_text())
     parts = list((run / "store" / "episodes").glob("*.parquet"))
     store = pd.concat([pd.read_parquet(p) for p in parts])
     for s in results["searches"]:
         arms = {c["id"]: c for c in s["candidates"]}
-        assert SFT_ARM in arms and arms[SFT_ARM]["pulls"] > 0
+        assert SFT_ARM in arms
+        assert arms[SFT_ARM]["pulls"] > 0
         # the arm ran π^SFT closed loop on the same seeds as the open-loop candidates (paired)
-        jobs = store[store["job"].str.contains(f"/{s['task']}/") & store["job"].str.startswith("search/trajectory")]
+        jobs = store[
+            store["job"].str.contains(f"/{s['task']}/") & store["job"].str.startswith("search/trajectory")
+        ]
         sft_seeds = set(jobs[jobs["job"].str.contains(SFT_ARM)]["seed"])
         seed_seeds = set(jobs[jobs["job"].str.endswith("/seed")]["seed"])
-        assert sft_seeds and sft_seeds <= seed_seeds | sft_seeds and min(sft_seeds) == min(seed_seeds)
+        k = min(len(sft_seeds), len(seed_seeds))
+        assert k > 0
+        assert sorted(sft_seeds)[:k] == sorted(seed_seeds)[:k]
         assert s["best_source"] == ("sft_closed_loop" if s["best"] == SFT_ARM else "open_loop")
     info = json.loads((run / "datasets" / "D_rft.json").read_text())
-    kept = {(s["task"], s["context"]) for s in results["searches"] if s["delta_hat"] - 1.96 * (s["delta_se"] or 0) > 0}
+    kept = {
+        (s["task"], s["context"])
+        for s in results["searches"]
+        if s["delta_hat"] - 1.96 * (s["delta_se"] or 0) > 0
+    }
     assert {(p["task"], p["context"]) for p in info["pairs"]} == kept
     assert {(p["task"], p["context"]) for p in info["not_distilled"]} == {
         (s["task"], s["context"]) for s in results["searches"]
@@ -80,4 +98,5 @@ def test_quick_search_with_the_sft_arm_and_the_lcb_rule(tmp_path: Path) -> None:
             if f.is_file():
                 assert (rft / f.relative_to(sft)).read_bytes() == f.read_bytes()
     else:
-        assert info["rows"] > 0 and not math.isnan(info["train"]["final_loss"])
+        assert info["rows"] > 0
+        assert not math.isnan(info["train"]["final_loss"])

@@ -258,7 +258,9 @@ def run_search(run: RunDir) -> dict[str, Any]:
         cands[(task, context)] = _candidates(run, task, context, seeds[(task, context)], instruction)
         path = _state_path(run, task, context)
         searches[(task, context)] = (
-            load_search(path) if path.is_file() else make_search(c.search.arm, arms_of(run, cands[(task, context)]))
+            load_search(path)
+            if path.is_file()
+            else make_search(c.search.arm, arms_of(run, cands[(task, context)]))
         )
         prefixes[(task, context)] = _job_prefix(run, task, context)
     bar = tqdm(desc="search rounds", unit="round", disable=not c.progress, dynamic_ncols=True)
