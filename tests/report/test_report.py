@@ -363,3 +363,22 @@ def test_summary_prints_every_claim_with_its_interval_preset_and_seed_block(tmp_
     assert f"claims: {sum(c.verdict == HELD for c in claims)} held" in out
     assert cli.main(["report", "--run", str(run), "--summary"]) == 0
     assert capsys.readouterr().out == out  # the same text every time: quotable verbatim
+
+
+def test_report_and_summary_state_the_sealed_runs_of_this_code_s_lineage(tmp_path, capsys, monkeypatch):
+    import re
+
+    from vlasteer import ledger
+
+    run = write_fixture(tmp_path / "run", media=False)
+    monkeypatch.setattr(
+        ledger,
+        "sealed_runs_in_lineage",
+        lambda *a, **k: ledger.Lineage(3, "this commit's lineage has made 3 sealed runs (L)"),
+    )
+    assert cli.main(["report", "--run", str(run), "--summary"]) == 0
+    assert "sealed-run ledger: this commit's lineage has made 3 sealed runs (L)" in capsys.readouterr().out
+    assert cli.main(["report", "--run", str(run)]) == 0
+    md = (run / "report" / "report.md").read_text()
+    assert re.search(r"seed block: [^;]+; sealed-run ledger: this commit's lineage has made 3 sealed runs", md)
+    assert "made 3 sealed runs" in (run / "report" / "report.html").read_text()

@@ -37,6 +37,7 @@ from vlasteer.report.render import Context
 from vlasteer.report.render import counts_text
 from vlasteer.report.render import render_html
 from vlasteer.report.render import render_markdown
+from vlasteer.report.summary import provenance
 from vlasteer.results import Experiment
 
 
@@ -193,6 +194,7 @@ def build_report(
         stages,
         max_inline_mb,
         unreadable,
+        provenance=provenance(run_dir),
     )
     html_path = out / "report.html"
     md_path = out / "report.md"

@@ -213,6 +213,8 @@ class Context:
     stages: list[tuple[str, str]]
     max_inline_mb: float
     unreadable: dict[str, str] = field(default_factory=dict)
+    provenance: str = ""
+    """The run's preset and seed block, and how many sealed runs this code's lineage has made."""
 
 
 def _counts(claims: Sequence[Claim]) -> dict[str, int]:
@@ -239,6 +241,7 @@ def render_html(ctx: Context) -> str:
         "<h1>vlasteer report</h1>",
         f"<p class='meta'>run <code>{_h(ctx.run_dir)}</code> · generated {now} from stored results "
         f"(<code>vlasteer report --run {_h(ctx.run_dir)}</code> rebuilds it)</p>",
+        f"<p class='meta'>{_h(ctx.provenance)}</p>",
     ]
     if ctx.fixture:
         parts.append(f"<p class='banner'><b>Synthetic fixture.</b> {_h(FIXTURE_BANNER)}</p>")
@@ -353,6 +356,8 @@ def render_markdown(ctx: Context) -> str:
         "# vlasteer report",
         "",
         f"Run `{ctx.run_dir}`, rebuilt from stored results by `vlasteer report --run {ctx.run_dir}`.",
+        "",
+        ctx.provenance,
         "",
     ]
     if ctx.fixture:

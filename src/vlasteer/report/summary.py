@@ -60,6 +60,19 @@ def seed_block_of(run_dir: Path) -> str:
     return str(data.get("seed_block", "evaluation"))
 
 
+def lineage_note() -> str:
+    """How many sealed runs this code's lineage has made, from the sealed-run ledger (``vlasteer.ledger``)."""
+    from vlasteer.ledger import sealed_runs_in_lineage
+
+    return sealed_runs_in_lineage().note
+
+
+def provenance(run_dir: str | Path) -> str:
+    """One line for the report's header: the run's preset and seed block, and the ledger's count."""
+    run_dir = Path(run_dir)
+    return f"preset: {preset_of(run_dir)}; seed block: {seed_block_of(run_dir)}; sealed-run ledger: {lineage_note()}"
+
+
 def findings(run_dir: str | Path, claims: Sequence[Claim], experiments: Sequence[str]) -> str:
     """The findings block of ``run_dir`` for ``claims`` (``evaluate_claims`` of its experiments)."""
     run_dir = Path(run_dir)
@@ -69,6 +82,7 @@ def findings(run_dir: str | Path, claims: Sequence[Claim], experiments: Sequence
         f"preset: {preset_of(run_dir)}; seed block: {seed_block_of(run_dir)}; "
         f"experiments: {', '.join(experiments) or 'none'}",
         "claims: " + ", ".join(f"{counts[v]} {v}" for v in VERDICTS),
+        "sealed-run ledger: " + lineage_note(),
         "",
     ]
     if (run_dir / "FIXTURE").exists():
