@@ -15,12 +15,12 @@ from steer_fakes import PsiHead
 from steer_fakes import obs
 
 from vlasteer.calibration import Threshold
-from vlasteer.deploy.steer import AsyncLFP
-from vlasteer.deploy.steer import SteerConfig
-from vlasteer.deploy.steer import SteeredVLA
-from vlasteer.deploy.steer import Steerer
-from vlasteer.deploy.steer import make_gate
-from vlasteer.deploy.steer import steered_source
+from vlasteer.deploy.steering import AsyncLFP
+from vlasteer.deploy.steering import SteerConfig
+from vlasteer.deploy.steering import SteeredVLA
+from vlasteer.deploy.steering import Steerer
+from vlasteer.deploy.steering import make_gate
+from vlasteer.deploy.steering import steered_source
 from vlasteer.errors import ConfigError
 from vlasteer.rollouts.language_sources import LanguageSourceError
 from vlasteer.rollouts.rollout import run_episodes
@@ -212,7 +212,7 @@ def test_async_never_blocks_the_vla_and_publishes_updates():
         assert later.startswith("steer: pick @")
         # it used the newest observation it had been handed, not the oldest queued one
         assert later in ("steer: pick @0", "steer: pick @4")
-        inner = steerer.source.inner.source
+        inner = steerer.source.inner
         assert isinstance(inner, AsyncLFP)
         assert inner.staleness
         assert inner.generate_ms

@@ -4,7 +4,7 @@ Used by ``bench/steering_latency.py`` (the benchmark, with stand-in and real LFP
 evaluate`` (E6 for the run's own π^RFT and improvement head, ``RUN/metrics/E6.json``).
 
 An *arm* is one way of choosing the VLA's prompt: ``vla_only`` (the task instruction), ``sync`` (each
-replan step waits for the LFP's ℓ_t, the paper) or ``async`` (``vlasteer.deploy.steer.AsyncLFP``: the LFP runs
+replan step waits for the LFP's ℓ_t, the paper) or ``async`` (``vlasteer.deploy.steering.AsyncLFP``: the LFP runs
 beside the loop and a replan step never waits for it). Every steered arm runs the NR variant (always
 steer): the gate runs once per episode, and is timed within the first step, but is not what is measured.
 
@@ -149,10 +149,10 @@ def run_arm(
     ``ImprovementGate`` to include the improvement head's cost). ``max_steps`` caps every episode
     (None: the environment's own limit).
     """
-    from vlasteer.deploy.steer import AsyncLFP
-    from vlasteer.deploy.steer import SteerConfig
-    from vlasteer.deploy.steer import always_steer
-    from vlasteer.deploy.steer import steered_source
+    from vlasteer.deploy.steering import AsyncLFP
+    from vlasteer.deploy.steering import SteerConfig
+    from vlasteer.deploy.steering import always_steer
+    from vlasteer.deploy.steering import steered_source
     from vlasteer.rollouts.language_sources import TaskInstruction
     from vlasteer.rollouts.rollout import run_episodes
 
@@ -198,7 +198,7 @@ def run_arm(
     row["total_ms"] = wall * 1e3 / max(1, vla.calls)
     row["replan_hz"] = vla.calls / wall if wall else math.nan
     if arm == "async":
-        inner = source.inner.source
+        inner = source.inner
         assert isinstance(inner, AsyncLFP)
         row["lfp_ms_off_path"] = _mean(inner.generate_ms)
         row["staleness_replans"] = _mean(inner.staleness)

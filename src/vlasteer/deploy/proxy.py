@@ -54,10 +54,10 @@ import websockets.sync.client
 import websockets.sync.server
 
 from vlasteer.config import parse
-from vlasteer.deploy.steer import SteerConfig
-from vlasteer.deploy.steer import Steerer
-from vlasteer.deploy.steer import always_steer
-from vlasteer.deploy.steer import make_gate
+from vlasteer.deploy.steering import SteerConfig
+from vlasteer.deploy.steering import Steerer
+from vlasteer.deploy.steering import always_steer
+from vlasteer.deploy.steering import make_gate
 from vlasteer.errors import ConfigError
 from vlasteer.errors import VlasteerError
 from vlasteer.rollouts.language_sources import Gate

@@ -19,6 +19,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from collections.abc import Mapping
 from collections.abc import Sequence
+from typing import NamedTuple
 from typing import Protocol
 from typing import runtime_checkable
 
@@ -185,7 +186,31 @@ class ClosedLoopLFP(_PerSlot):
 
 
 Gate = Callable[[Observation, Sequence[str]], Sequence[bool]]
-"""``gate(observations_0, tasks) -> steer?`` per row, batched over episodes that start together."""
+"""``gate(observations_0, tasks) -> steer?`` per row, batched over episodes that start together.
+
+A gate may expose ``last_scores`` (ψ of its latest call, as ``calibration.ImprovementGate`` does);
+``read_gate`` then reports ψ beside each decision.
+"""
+
+
+class GateResult(NamedTuple):
+    """The gate's decisions for a batch of episodes at o_0, with ψ where the gate exposes it."""
+
+    steer: list[bool]
+    psi: list[float | None]
+
+
+def read_gate(gate: Gate, decisions: Sequence[bool], n: int) -> GateResult:
+    """Check that ``gate`` decided for all ``n`` episodes and pair each decision with its ψ (or None).
+
+    The one place that reads a gate's output: ``Steered`` and the deployment's ``SteeredSource`` share it.
+    """
+    decisions = list(decisions)
+    if len(decisions) != n:
+        raise LanguageSourceError(f"gate returned {len(decisions)} decisions for {n} episodes")
+    scores = list(getattr(gate, "last_scores", None) or [])
+    psi = [float(s) for s in scores] if len(scores) == n else [None] * n
+    return GateResult([bool(d) for d in decisions], psi)
 
 
 class Steered(_PerSlot):
@@ -193,6 +218,8 @@ class Steered(_PerSlot):
 
     The decision is made once, at replan index 0, and held for the episode; ``gate_decision`` reports it.
     A gate that raises or returns the wrong number of decisions is an infrastructure fault.
+    Subclasses change how the gate and the inner source are called by overriding ``decide`` and
+    ``steered_prompts`` (the deployment's ``SteeredSource`` adds a time budget and fall-backs there).
     """
 
     def __init__(self, inner: LanguageSource, gate: Gate) -> None:
@@ -215,28 +242,34 @@ class Steered(_PerSlot):
         """ψ(o_0, task) behind the decision, when the gate exposes it (``ImprovementGate.last_scores``)."""
         return self._score.get(env_id)
 
+    def decide(self, env_ids: Sequence[int], obs: Observation) -> GateResult:
+        """The gate's decisions for the episodes in ``env_ids``, at their o_0 (``obs`` rows match)."""
+        tasks = [self.instruction(i) for i in env_ids]
+        try:
+            decisions = list(self.gate(obs, tasks))
+        except Exception as err:
+            raise LanguageSourceError(f"gate failed: {type(err).__name__}: {err}") from err
+        return read_gate(self.gate, decisions, len(tasks))
+
+    def steered_prompts(
+        self, env: VecEnv, env_ids: Sequence[int], obs: Observation, replan_index: Sequence[int]
+    ) -> list[str]:
+        """The inner source's prompts for the steered episodes among the replanning ones."""
+        return self.inner.prompts(env, env_ids, obs, replan_index)
+
     def prompts(self, env, env_ids, obs, replan_index) -> list[str]:
         env_ids = list(env_ids)
         first = [k for k, i in enumerate(env_ids) if self._steer.get(i) is None]
         if first:
-            sub = rows(obs, first)
-            try:
-                decisions = list(self.gate(sub, [self.instruction(env_ids[k]) for k in first]))
-            except Exception as err:
-                raise LanguageSourceError(f"gate failed: {type(err).__name__}: {err}") from err
-            if len(decisions) != len(first):
-                raise LanguageSourceError(
-                    f"gate returned {len(decisions)} decisions for {len(first)} episodes"
-                )
-            scores = list(getattr(self.gate, "last_scores", None) or [])
-            for j, (k, d) in enumerate(zip(first, decisions, strict=True)):
-                self._steer[env_ids[k]] = bool(d)
-                self._score[env_ids[k]] = float(scores[j]) if len(scores) == len(first) else None
+            result = self.decide([env_ids[k] for k in first], rows(obs, first))
+            for k, d, psi in zip(first, result.steer, result.psi, strict=True):
+                self._steer[env_ids[k]] = d
+                self._score[env_ids[k]] = psi
         out = [self.instruction(i) for i in env_ids]
         steer = [k for k, i in enumerate(env_ids) if self._steer[i]]
         if steer:
             sub = rows(obs, steer)
-            inner = self.inner.prompts(
+            inner = self.steered_prompts(
                 env, [env_ids[k] for k in steer], sub, [replan_index[k] for k in steer]
             )
             for k, p in zip(steer, _check_prompts(inner, len(steer), "steered inner source"), strict=True):

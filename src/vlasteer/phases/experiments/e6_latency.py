@@ -19,8 +19,8 @@ E6_CONFIGS = {"vla_only": "VLA only", "sync": "steered sync", "async": "steered 
 def experiment_e6(run: RunDir) -> Experiment:
     """Latency per replan step and success: the VLA alone, and steered by the run's π^RFT (sync, async)."""
     from vlasteer.deploy.latency import measure
-    from vlasteer.deploy.steer import SteerConfig
-    from vlasteer.deploy.steer import make_gate
+    from vlasteer.deploy.steering import SteerConfig
+    from vlasteer.deploy.steering import make_gate
     from vlasteer.envs.tabletop import CONTROL_HZ
     from vlasteer.phases import factories
     from vlasteer.rollouts.language_sources import TaskInstruction
@@ -145,7 +145,7 @@ def experiment_e6(run: RunDir) -> Experiment:
         f"{c.exp.condition!r} (the LFP's training scene), instruction {e.latency.perturbation!r}; one batch of "
         f"{env.num_envs} environments, so one replan round is one batched VLA (and LFP) call.",
         "Steered configs run the run's π^RFT with its improvement head as an NR gate (ψ computed at o_0, every "
-        "episode steers), so the LFP is on every replan step: sync waits for ℓ_t, async (vlasteer.deploy.steer.AsyncLFP) "
+        "episode steers), so the LFP is on every replan step: sync waits for ℓ_t, async (vlasteer.deploy.steering.AsyncLFP) "
         "never waits (its generate time is 'off path'; staleness = replan steps between the observation an ℓ "
         "was computed from and its use).",
         "total ms = wall time per replan round, everything included (VLA, LFP on the path, environment, clock "
