@@ -224,3 +224,50 @@ def test_steered_records_psi_from_an_improvement_gate_and_the_store_keeps_it(tmp
     run_stored(store, "gated", PointReachEnv(num_envs=2), PromptedPointVLA(), source, specs, progress=False)
     store.flush()
     assert sorted((r.gate, r.psi) for r in store.results("gated")) == [(False, -1.0), (True, 1.0)]
+
+
+def test_read_gate_pairs_each_decision_with_its_psi_when_the_gate_exposes_it():
+    from vlasteer.rollouts.language_sources import GateResult
+    from vlasteer.rollouts.language_sources import LanguageSourceError
+    from vlasteer.rollouts.language_sources import read_gate
+
+    def plain(o, t):
+        return [1, 0]
+
+    assert read_gate(plain, plain(None, None), 2) == GateResult([True, False], [None, None])
+
+    class Scored:
+        def __init__(self, scores):
+            self.last_scores = scores
+
+    assert read_gate(Scored([0.25, -1]), [True, False], 2) == GateResult([True, False], [0.25, -1.0])
+    # ψ that does not match the batch is not attributed to anyone
+    assert read_gate(Scored([0.25]), [True, False], 2).psi == [None, None]
+    with pytest.raises(LanguageSourceError, match="gate returned 1 decisions for 2 episodes"):
+        read_gate(plain, [True], 2)
+
+
+def test_steered_hooks_let_a_subclass_change_how_the_gate_and_the_inner_source_are_called():
+    from vlasteer.rollouts.language_sources import GateResult
+
+    calls: list[tuple[str, list[int]]] = []
+
+    class Logged(Steered):
+        def decide(self, env_ids, obs):
+            calls.append(("gate", list(env_ids)))
+            return GateResult([i % 2 == 0 for i in env_ids], [float(i) for i in env_ids])
+
+        def steered_prompts(self, env, env_ids, obs, replan_index):
+            calls.append(("inner", list(env_ids)))
+            return super().steered_prompts(env, env_ids, obs, replan_index)
+
+    source = Logged(StaticRewrite("steered"), lambda o, t: [False] * len(t))
+    res = run(source, point_specs(3), b=3, max_attempts=1)
+    assert [r.gate for r in res] == [True, False, True]
+    assert [r.psi for r in res] == [0.0, 1.0, 2.0]
+    assert calls[0] == ("gate", [0, 1, 2])  # once, at o_0, for every episode that starts together
+    inner = [ids for what, ids in calls[1:] if what == "inner"]
+    assert inner
+    assert all(ids and set(ids) <= {0, 2} for ids in inner)  # refused slot 1 never reaches the inner source
+    assert [what for what, _ in calls].count("gate") == 1
+    assert {p for r in res if r.gate for p in r.prompts} == {"steered"}
