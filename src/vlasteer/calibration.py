@@ -16,8 +16,10 @@ calibration draw. Beyond the paper, this module also offers
 * Mondrian (per-task) calibration: one threshold per group, with a documented fallback for groups
   with too few harmful examples or never seen in calibration.
 
-It also holds the gate that ``language_sources.Steered`` calls (ψ from the LFP's features, then
-the threshold), the paper's confusion-matrix metrics, and the α sweep of experiment E4.
+It also holds the one steering gate, ``ImprovementGate`` (ψ from the LFP's features at o_0, then the
+threshold: NR, RFT and CP differ only in the threshold), which ``language_sources.Steered``, the
+deployment's ``deploy.steering`` wrappers and the proxy call; the paper's confusion-matrix metrics;
+and the α sweep of experiment E4.
 Everything here is pure numpy; see ``docs/calibration.md``.
 """
 
@@ -547,7 +549,8 @@ class _Scorer(Protocol):
 class ImprovementGate:
     """``gate(observations_0, tasks) -> [steer?]``: ψ = head(features(o_0, task)), then ψ ≥ q̂.
 
-    This is the callable that ``language_sources.Steered`` takes. ``features`` is the LFP's
+    This is the callable that ``language_sources.Steered`` takes (``deploy.steering.make_gate`` builds
+    it for a variant; ``language_sources.read_gate`` reads its decisions with ψ). ``features`` is the LFP's
     ``features`` method ((B, d) final hidden states), ``head`` any object with ``predict`` (the
     ``ImprovementHead`` seam), and ``threshold`` a ``Threshold`` (NR, RFT or CP) or a
     ``MondrianThreshold``. For a per-task threshold, ``group_of`` maps the prompt text the gate

@@ -90,7 +90,9 @@ def steered(lfp_path: str, head_path: str, threshold: float | str, device: str =
     """``Steered(ClosedLoopLFP(π), ImprovementGate(π.features, ψ, threshold))``.
 
     ``threshold`` is a number (0.0: the paper's RFT rule; -inf: never refuse) or the path of a
-    threshold JSON written by ``vlasteer calibrate``.
+    threshold JSON written by ``vlasteer calibrate``: the one gate, whose variants differ only in it.
+    The evaluation runs the bare ``Steered`` (no budget, no fall-backs, no log): a fault is an
+    infrastructure error the engine retries, and the decisions and ψ land in ``EpisodeResult``.
     """
     from vlasteer.calibration import ImprovementGate
     from vlasteer.calibration import Threshold
