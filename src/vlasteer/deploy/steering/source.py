@@ -100,7 +100,6 @@ class SteeredSource(Steered):
         env_ids = list(env_ids)
         tasks = [self.instruction(i) for i in env_ids]
         n = len(tasks)
-
         refused: list[str] = []
 
         def refuse(why: str) -> GateResult:
