@@ -19,11 +19,11 @@ from steer_fakes import FakeLFP
 from steer_fakes import libero_request
 from steer_fakes import prompt_code
 
-from vlasteer.deploy.proxy import EPISODE_START_KEY
-from vlasteer.deploy.proxy import ProxyConfig
+from vlasteer.deploy.lfp_view import lfp_view
 from vlasteer.deploy.proxy import SteeringProxy
-from vlasteer.deploy.proxy import lfp_view
-from vlasteer.deploy.proxy import load_steering
+from vlasteer.deploy.proxy_config import ProxyConfig
+from vlasteer.deploy.proxy_config import load_steering
+from vlasteer.deploy.proxy_session import EPISODE_START_KEY
 from vlasteer.errors import ConfigError
 from vlasteer.vlas.openpi.server import PolicyServer
 

@@ -21,8 +21,8 @@ from steer_fakes import EchoPromptVLA
 from steer_fakes import FakeLFP
 from steer_fakes import libero_request
 
-from vlasteer.deploy.proxy import ProxyConfig
 from vlasteer.deploy.proxy import SteeringProxy
+from vlasteer.deploy.proxy_config import ProxyConfig
 from vlasteer.vlas.openpi import protocol
 from vlasteer.vlas.openpi.protocol import WireLimits
 from vlasteer.vlas.openpi.server import PolicyServer
