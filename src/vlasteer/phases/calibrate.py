@@ -26,6 +26,7 @@ import sys
 import time
 import warnings
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -38,11 +39,13 @@ from vlasteer.phases.rundir import header
 from vlasteer.phases.rundir import open_run
 from vlasteer.phases.rundir import stage_config
 
+if TYPE_CHECKING:
+    from vlasteer.calibration import AnyThreshold
+    from vlasteer.phases.schema import CalibrateConfig
+
 
 def run_calibrate(run: RunDir, steered_prefix: str = "calibrate") -> dict:
     """D_cal and q̂ at ``calibrate.alpha``; ``steered_prefix`` names the steered arm's store jobs."""
-    from vlasteer.calibration import CalibrationWarning
-    from vlasteer.calibration import ConformalCalibrator
     from vlasteer.calibration import MondrianThreshold
 
     t0 = time.perf_counter()
@@ -56,24 +59,14 @@ def run_calibrate(run: RunDir, steered_prefix: str = "calibrate") -> dict:
         rollouts=2 * len(combos) * cal.rollouts,
     )
     per_combo = paired_delta(run, "calibrate", combos, cal.rollouts, "calibrate", steered_prefix)
-    rows = []
-    for combo in per_combo:
-        if not np.isfinite(combo["delta_hat"]):
-            continue
-        for seed in combo["seeds"]:
-            rows.append(
-                {**{k: combo[k] for k in ("condition", "perturbation", "task", "delta_hat")}, "seed": seed}
-            )
+    rows = d_cal_rows(per_combo)
     specs = [EpisodeSpec(r["task"], r["condition"], r["seed"], r["perturbation"]) for r in rows]
     scores = psi(run, specs)
     for r, s in zip(rows, scores, strict=True):
         r["score"] = float(s)
-    deltas = np.array([r["delta_hat"] for r in rows])
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always", CalibrationWarning)
-        threshold = ConformalCalibrator(cal).fit(scores, deltas, groups=[r["task"] for r in rows])
-    for w in caught:
-        print(f"calibrate: warning: {w.message}", file=sys.stderr)
+    threshold, messages = fit_threshold(cal, scores, rows)
+    for message in messages:
+        print(f"calibrate: warning: {message}", file=sys.stderr)
     if isinstance(threshold, MondrianThreshold):
         threshold = dataclasses.replace(threshold, prompt_groups=prompt_groups(run, threshold.per_group))
         outputs = {
@@ -93,6 +86,36 @@ def run_calibrate(run: RunDir, steered_prefix: str = "calibrate") -> dict:
             file=sys.stderr,
         )
     return threshold.to_json()
+
+
+def d_cal_rows(per_combo: Sequence[dict]) -> list[dict]:
+    """D_cal rows: one per steered seed of each combination with a Δ̂, labelled with its combination's Δ̂."""
+    rows = []
+    for combo in per_combo:
+        if not np.isfinite(combo["delta_hat"]):
+            continue
+        for seed in combo["seeds"]:
+            rows.append(
+                {**{k: combo[k] for k in ("condition", "perturbation", "task", "delta_hat")}, "seed": seed}
+            )
+    return rows
+
+
+def fit_threshold(
+    cal: CalibrateConfig, scores: np.ndarray, rows: Sequence[dict]
+) -> tuple[AnyThreshold, list[str]]:
+    """q̂ from ψ ``scores`` (N,) and D_cal ``rows`` (their Δ̂, and their task as the Mondrian group).
+
+    Returns the threshold and the calibrator's warnings (e.g. too few harmful rows), for the stage to print.
+    """
+    from vlasteer.calibration import CalibrationWarning
+    from vlasteer.calibration import ConformalCalibrator
+
+    deltas = np.array([r["delta_hat"] for r in rows])
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", CalibrationWarning)
+        threshold = ConformalCalibrator(cal).fit(scores, deltas, groups=[r["task"] for r in rows])
+    return threshold, [str(w.message) for w in caught]
 
 
 def prompt_groups(run: RunDir, tasks) -> dict[str, str]:

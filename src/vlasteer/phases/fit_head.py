@@ -64,8 +64,18 @@ def rft_delta_rows(run: RunDir, rows: Sequence[dict]) -> list[dict]:
         flush=True,
     )
     digest = lfp_digest(require(run.checkpoint("rft"), "rft"))
+    per_combo = paired_delta(run, "fit_head", combos, n, "fit_head", steered_prefix=f"fit_head/{digest}")
+    return rft_label_rows(per_combo, context)
+
+
+def rft_label_rows(per_combo: Sequence[dict], context: dict[tuple[str, str, str], str]) -> list[dict]:
+    """D_Δ rows labelled with π^RFT's Δ̂: one per steered seed of each ``paired_delta`` combination.
+
+    ``context`` maps (condition, perturbation, task) to the D_Δ context name. The label's s.e. is that of a
+    difference of two independent success rates, √(p_s(1 − p_s)/n + p_b(1 − p_b)/n_base).
+    """
     out = []
-    for c in paired_delta(run, "fit_head", combos, n, "fit_head", steered_prefix=f"fit_head/{digest}"):
+    for c in per_combo:
         if not np.isfinite(c["delta_hat"]):
             continue  # every rollout of an arm failed to run: no estimate, no rows
         p_s, p_b = c["steered_success"], c["base_success"]

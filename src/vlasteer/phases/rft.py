@@ -17,8 +17,10 @@ import hashlib
 import json
 import sys
 import time
+from collections.abc import Callable
 from collections.abc import Sequence
 from functools import partial
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -33,6 +35,9 @@ from vlasteer.phases.rundir import stage_config
 from vlasteer.phases.rundir import stage_seed
 from vlasteer.phases.schema import parse_context
 from vlasteer.phases.search import context_id
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 
 def sequence_digest(sequence: list[str]) -> str:
@@ -82,13 +87,42 @@ def collect(run: RunDir, prefix: str = "rft") -> dict:
         if not jobs:
             break
         run.run_jobs(jobs)
+    pairs = [(task, context, run.episodes_of(st["jobs"])) for (task, context), st in state.items()]
+    rows, per_pair = d_rft_rows(pairs, want, run.store.load_steps)
+    for entry in per_pair:
+        if entry["successful"] < want:
+            print(
+                f"rft: only {entry['successful']} of {want} successful rollouts of ℓ* for {entry['task']} @ "
+                f"{entry['context']} after {c.rft.max_rounds} rounds; training on what there is",
+                file=sys.stderr,
+            )
+    if not rows:
+        raise VlasteerError(
+            "no rollout of any ℓ* succeeded, so D_RFT is empty; raise rft.max_rounds or rft.round_size"
+        )
+    LanguageDataset.from_rows(rows).save(run.dataset("rft"))
+    info = {"rows": len(rows), "pairs": per_pair}
+    write_json(run.path("datasets", "D_rft.json"), info)
+    return info
+
+
+def d_rft_rows(
+    pairs: Sequence[tuple[str, str, pd.DataFrame]],
+    want: int,
+    load_steps: Callable[[str], dict[str, np.ndarray]],
+) -> tuple[list[dict], list[dict]]:
+    """D_RFT rows and the per-pair summary from each (task, context)'s stored ℓ* episodes.
+
+    The first ``want`` successful episodes with recorded steps (by job, then index) give one row per replan
+    step t: (o_t, the episode's instruction, ℓ*_t), o_t being step t·h of the stored steps (h = replan_steps).
+    """
     rows, per_pair = [], []
-    for (task, context), st in state.items():
-        df = run.episodes_of(st["jobs"])
+    for task, context, df in pairs:
         episodes = df.sort_values(["job", "index"]).to_dict("records") if len(df) else []
-        good = [row for row in episodes if row["success"] and row.get("steps_path")][:want]
+        # a string path: the store reads a missing path back as None or, beside stored ones, as NaN
+        good = [row for row in episodes if row["success"] and isinstance(row.get("steps_path"), str)][:want]
         for k, row in enumerate(good):
-            steps = run.store.load_steps(row["key"])
+            steps = load_steps(row["key"])
             h = max(1, int(row["replan_steps"]))
             agent, wrist = steps["agent_image"][::h], steps["wrist_image"][::h]
             prompts = list(row["prompts"])
@@ -114,20 +148,7 @@ def collect(run: RunDir, prefix: str = "rft") -> dict:
                 "success_rate": float(np.mean([r["success"] for r in episodes])) if episodes else None,
             }
         )
-        if len(good) < want:
-            print(
-                f"rft: only {len(good)} of {want} successful rollouts of ℓ* for {task} @ {context} after "
-                f"{c.rft.max_rounds} rounds; training on what there is",
-                file=sys.stderr,
-            )
-    if not rows:
-        raise VlasteerError(
-            "no rollout of any ℓ* succeeded, so D_RFT is empty; raise rft.max_rounds or rft.round_size"
-        )
-    LanguageDataset.from_rows(rows).save(run.dataset("rft"))
-    info = {"rows": len(rows), "pairs": per_pair}
-    write_json(run.path("datasets", "D_rft.json"), info)
-    return info
+    return rows, per_pair
 
 
 def run_rft(run: RunDir, prefix: str = "rft") -> dict:

@@ -36,6 +36,7 @@ from vlasteer.config import write_json
 from vlasteer.environment import EpisodeSpec
 from vlasteer.errors import VlasteerError
 from vlasteer.phases.best_arm import BASE
+from vlasteer.phases.best_arm import BestArmSearch
 from vlasteer.phases.best_arm import load_search
 from vlasteer.phases.best_arm import make_search
 from vlasteer.phases.rundir import BASE_OFFSET
@@ -255,47 +256,10 @@ def run_search(run: RunDir) -> dict[str, Any]:
     delta_rows = []
     base_seed = stage_seed("search", c.seed, c.seed_block)
     for (task, context), s in searches.items():
-        best = s.best
-        est = {e.arm: e for e in s.estimates()}
-        condition, perturbation = parse_context(context)
-        entry = {
-            "task": task,
-            "context": context,
-            "seed_sequence": seeds[(task, context)],
-            "best": best,
-            "best_sequence": cands[(task, context)][best],
-            "delta_hat": est[best].delta_hat,
-            "delta_se": est[best].delta_se,
-            "base": {"pulls": s.pulls[BASE], "successes": s.successes[BASE]},
-            "spent": s.spent,
-            "candidates": [
-                {
-                    "id": e.arm,
-                    "sequence_head": _runs(cands[(task, context)][e.arm]),
-                    "pulls": e.pulls,
-                    "success": e.mean,
-                    "success_se": e.se,
-                    "delta_hat": e.delta_hat,
-                    "delta_se": e.delta_se,
-                    "alive": e.alive,
-                }
-                for e in s.estimates()
-            ],
-        }
-        summary["searches"].append(entry)
-        n_best = s.pulls[best] + s.skipped.get(best, 0)
-        for i in range(n_best):
-            delta_rows.append(
-                {
-                    "task": task,
-                    "condition": condition,
-                    "perturbation": perturbation,
-                    "seed": base_seed + i,
-                    "context": context,
-                    "delta_hat": est[best].delta_hat,
-                    "delta_se": est[best].delta_se,
-                }
-            )
+        summary["searches"].append(
+            search_entry(task, context, seeds[(task, context)], cands[(task, context)], s)
+        )
+        delta_rows.extend(d_delta_rows(task, context, s, base_seed))
     write_json(results_path(run), summary)
     if is_main_search(run):
         write_json(run.path("datasets", "D_delta.json"), {"rows": delta_rows})
@@ -307,6 +271,62 @@ def run_search(run: RunDir) -> dict[str, Any]:
             file=sys.stderr,
         )
     return summary
+
+
+def search_entry(
+    task: str, context: str, seed_sequence: list[str], candidates: dict[str, list[str]], search: BestArmSearch
+) -> dict[str, Any]:
+    """results.json's entry for one finished search: ℓ* = the search's best arm, and every candidate's Δ̂ ± s.e."""
+    best = search.best
+    est = {e.arm: e for e in search.estimates()}
+    return {
+        "task": task,
+        "context": context,
+        "seed_sequence": seed_sequence,
+        "best": best,
+        "best_sequence": candidates[best],
+        "delta_hat": est[best].delta_hat,
+        "delta_se": est[best].delta_se,
+        "base": {"pulls": search.pulls[BASE], "successes": search.successes[BASE]},
+        "spent": search.spent,
+        "candidates": [
+            {
+                "id": e.arm,
+                "sequence_head": _runs(candidates[e.arm]),
+                "pulls": e.pulls,
+                "success": e.mean,
+                "success_se": e.se,
+                "delta_hat": e.delta_hat,
+                "delta_se": e.delta_se,
+                "alive": e.alive,
+            }
+            for e in search.estimates()
+        ],
+    }
+
+
+def d_delta_rows(task: str, context: str, search: BestArmSearch, base_seed: int) -> list[dict[str, Any]]:
+    """D_Δ rows of one search: one per o_0 of ℓ*'s rollouts (seeds base_seed + i), each labelled with ℓ*'s Δ̂.
+
+    Every rollout index ℓ* was given counts, skipped ones (failed for good) included: a row needs only o_0,
+    which the spec fixes.
+    """
+    best = search.best
+    est = search.estimate(best)
+    condition, perturbation = parse_context(context)
+    n_best = search.pulls[best] + search.skipped.get(best, 0)
+    return [
+        {
+            "task": task,
+            "condition": condition,
+            "perturbation": perturbation,
+            "seed": base_seed + i,
+            "context": context,
+            "delta_hat": est.delta_hat,
+            "delta_se": est.delta_se,
+        }
+        for i in range(n_best)
+    ]
 
 
 def _runs(seq: Sequence[str]) -> list[str]:
