@@ -27,61 +27,13 @@ from __future__ import annotations
 
 import sys
 import time
-from dataclasses import dataclass
 
-# the measuring core lives in the package (``vlasteer evaluate`` writes E6 with it); re-exported here
-from vlasteer.deploy.latency import REAL_LFP_LABELS  # noqa: F401
-from vlasteer.deploy.latency import OracleReplayLFP  # noqa: F401
+# the measuring core and this benchmark's config live in the package (``vlasteer evaluate`` writes E6 with it)
+from vlasteer.deploy.latency import LatencyBenchConfig
 from vlasteer.deploy.latency import OracleView
-from vlasteer.deploy.latency import PacedVLA  # noqa: F401
-from vlasteer.deploy.latency import _real_lfp  # noqa: F401
-from vlasteer.deploy.latency import aggregate as _aggregate  # noqa: F401
 from vlasteer.deploy.latency import markdown
 from vlasteer.deploy.latency import measure
-from vlasteer.deploy.latency import run_arm  # noqa: F401
 from vlasteer.testing.tiny_qwen import load_tiny_qwen_lfp
-
-
-@dataclass(frozen=True)
-class LatencyConfig:
-    latencies: tuple[float, ...] = (0.0, 50.0, 200.0)
-    """Injected LFP latencies (ms per generate call)."""
-    episodes: int = 42
-    """Episodes per arm and repeat (spread over the training tasks)."""
-    tasks: int | None = None
-    """Use only the first this many training tasks (None: all of them)."""
-    batch_size: int = 14
-    """Environments stepped together (one batched VLA and LFP call per replan round)."""
-    perturbation: str = "sood2"
-    """Semantic perturbation of the instruction (paraphrases leave room for steering to help)."""
-    condition: str = "nominal"
-    """Visual condition."""
-    repeats: int = 3
-    """Runs of every arm (new seeds each; arms interleaved, order reversed on odd repeats): timings are
-    medians, success is pooled."""
-    regimes: tuple[str, ...] = ("free", "paced")
-    """free: as fast as the CPU goes; paced: each replan round takes at least h / CONTROL_HZ seconds."""
-    seed: int = 0
-    """Offsets episode seeds and VLA noise."""
-    lfp: str | None = None
-    """A saved LFP directory (e.g. from ``vlasteer sft``): adds sync and async arms with its real latency
-    (its language, not the oracle's)."""
-    qwen_tiny: bool = False
-    """Add sync and async arms with the Qwen3-VL LFP on a tiny random checkpoint (latency path only)."""
-    qwen_dir: str | None = None
-    """Where to write the tiny Qwen3-VL checkpoint (None: a temporary directory, removed afterwards)."""
-    json: str | None = None
-    """Write the results here."""
-
-    def __post_init__(self) -> None:
-        from vlasteer.errors import ConfigError
-
-        if self.episodes < 1 or self.batch_size < 1 or self.repeats < 1:
-            raise ConfigError("episodes, batch_size and repeats must each be at least 1")
-        if self.tasks is not None and self.tasks < 1:
-            raise ConfigError(f"tasks must be at least 1 (or omitted for all), got {self.tasks}")
-        if self.qwen_dir is not None and not self.qwen_tiny:
-            raise ConfigError("qwen_dir is only used with --qwen-tiny; add it or drop --qwen-dir")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -89,7 +41,7 @@ def main(argv: list[str] | None = None) -> int:
     from vlasteer.config import write_json
 
     cfg = parse(
-        LatencyConfig,
+        LatencyBenchConfig,
         argv if argv is not None else sys.argv[1:],
         prog="steering_latency.py",
         description=__doc__,

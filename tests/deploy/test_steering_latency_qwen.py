@@ -1,56 +1,47 @@
 """E6 on the tiny Qwen3-VL (``bench/steering_latency.py --qwen-tiny``): the arms run the real Qwen3-VL LFP.
 
-The bench's own loader writes a tiny random checkpoint and loads it through ``Qwen3VLLFP``; one short
+The tiny-Qwen loader the bench uses writes a tiny random checkpoint and loads it through ``Qwen3VLLFP``; one short
 episode per arm on the built-in tabletop, with a VLA double that records the prompts it was given.
 """
 
 from __future__ import annotations
 
-import importlib.util
 import math
-import sys
-from pathlib import Path
 
 import pytest
 import torch
 from steer_fakes import EchoPromptVLA
 
+from vlasteer.deploy.latency import LatencyBenchConfig
+from vlasteer.deploy.latency import OracleView
+from vlasteer.deploy.latency import PacedVLA
+from vlasteer.deploy.latency import real_lfp
+from vlasteer.deploy.latency import run_arm
 from vlasteer.environment import EpisodeSpec
 from vlasteer.envs.tabletop import TRAIN_TASKS
 from vlasteer.envs.tabletop import TabletopConfig
 from vlasteer.envs.tabletop import TabletopEnv
+from vlasteer.errors import ConfigError
+from vlasteer.testing.tiny_qwen import load_tiny_qwen_lfp
 
 torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="module")
-def bench():
-    path = Path(__file__).resolve().parents[2] / "bench" / "steering_latency.py"
-    spec = importlib.util.spec_from_file_location("steering_latency", path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up there
-    spec.loader.exec_module(module)
-    yield module
-    sys.modules.pop(spec.name, None)
-
-
-@pytest.fixture(scope="module")
-def qwen_lfp(bench, tmp_path_factory):
-    return bench.load_tiny_qwen_lfp(tmp_path_factory.mktemp("qwen") / "tiny-qwen3vl")
+def qwen_lfp(tmp_path_factory):
+    return load_tiny_qwen_lfp(tmp_path_factory.mktemp("qwen") / "tiny-qwen3vl")
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("mode", ["sync", "async"])
-def test_qwen_tiny_arm_steers_the_vla_with_qwen_language(bench, qwen_lfp, mode):
-    env = bench.OracleView(TabletopEnv(num_envs=1, config=TabletopConfig()))
+def test_qwen_tiny_arm_steers_the_vla_with_qwen_language(qwen_lfp, mode):
+    env = OracleView(TabletopEnv(num_envs=1, config=TabletopConfig()))
     echo = EchoPromptVLA(horizon=10, dim=env.action_dim, replan=5)
     # a 0.5 s robot clock (4 s episode): the async worker's first generate (~0.1-0.3 s on an idle machine,
     # over 1 s on a loaded one) lands within the episode
-    vla = bench.PacedVLA(echo, period_s=0.5)
+    vla = PacedVLA(echo, period_s=0.5)
     spec = EpisodeSpec(task=TRAIN_TASKS[0], condition="nominal", perturbation="sood2", seed=7)
-    row = bench.run_arm(
-        env, vla, mode, "qwen_tiny", [spec], seed=0, lfp={"qwen_tiny": qwen_lfp}, max_steps=40
-    )
+    row = run_arm(env, vla, mode, "qwen_tiny", [spec], seed=0, lfp={"qwen_tiny": qwen_lfp}, max_steps=40)
     assert (row["episodes"], row["errors"]) == (1, 0)
     assert row["replan_rounds"] == 8  # 40 steps, 5 actions executed per replan
     assert math.isfinite(row["total_ms"])
@@ -68,13 +59,11 @@ def test_qwen_tiny_arm_steers_the_vla_with_qwen_language(bench, qwen_lfp, mode):
         assert any(p != instruction for p in echo.prompts_seen[1:])  # Qwen3-VL's ℓ reached the VLA
 
 
-def test_real_lfp_arm_without_that_lfp_names_the_problem(bench):
+def test_real_lfp_arm_without_that_lfp_names_the_problem():
     with pytest.raises(KeyError, match="qwen_tiny"):
-        bench._real_lfp({"lfp": object()}, "qwen_tiny")
+        real_lfp({"lfp": object()}, "qwen_tiny")
 
 
-def test_qwen_dir_without_qwen_tiny_is_rejected(bench):
-    from vlasteer.errors import ConfigError
-
+def test_qwen_dir_without_qwen_tiny_is_rejected():
     with pytest.raises(ConfigError, match="qwen-tiny"):
-        bench.LatencyConfig(qwen_dir="/tmp/x")
+        LatencyBenchConfig(qwen_dir="/tmp/x")

@@ -1,7 +1,7 @@
 """E6's measuring core: latency per replan step and success of VLA-only, synchronous and asynchronous steering.
 
-Used by ``bench/steering_latency.py`` (the benchmark, with stand-in and real LFPs) and by ``vlasteer
-evaluate`` (E6 for the run's own π^RFT and improvement head, ``RUN/metrics/E6.json``).
+Used by ``bench/steering_latency.py`` (the benchmark, with stand-in and real LFPs; its options are
+``LatencyBenchConfig``) and by ``vlasteer evaluate`` (E6 for the run's own π^RFT and improvement head, ``RUN/metrics/E6.json``).
 
 An *arm* is one way of choosing the VLA's prompt: ``vla_only`` (the task instruction), ``sync`` (each
 replan step waits for the LFP's ℓ_t, the paper) or ``async`` (``vlasteer.deploy.steer.AsyncLFP``: the LFP runs
@@ -27,9 +27,12 @@ import time
 from collections.abc import Callable
 from collections.abc import Mapping
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+from vlasteer.errors import ConfigError
 
 ARMS = ("vla_only", "sync", "async")
 
@@ -116,12 +119,55 @@ class PacedVLA:
         return self.vla.infer(observations, prompts, noise_seeds)
 
 
+@dataclass(frozen=True)
+class LatencyBenchConfig:
+    """``bench/steering_latency.py``'s options: the arms, LFP latencies, regimes and episodes it measures."""
+
+    latencies: tuple[float, ...] = (0.0, 50.0, 200.0)
+    """Injected LFP latencies (ms per generate call)."""
+    episodes: int = 42
+    """Episodes per arm and repeat (spread over the training tasks)."""
+    tasks: int | None = None
+    """Use only the first this many training tasks (None: all of them)."""
+    batch_size: int = 14
+    """Environments stepped together (one batched VLA and LFP call per replan round)."""
+    perturbation: str = "sood2"
+    """Semantic perturbation of the instruction (paraphrases leave room for steering to help)."""
+    condition: str = "nominal"
+    """Visual condition."""
+    repeats: int = 3
+    """Runs of every arm (new seeds each; arms interleaved, order reversed on odd repeats): timings are
+    medians, success is pooled."""
+    regimes: tuple[str, ...] = ("free", "paced")
+    """free: as fast as the CPU goes; paced: each replan round takes at least h / CONTROL_HZ seconds."""
+    seed: int = 0
+    """Offsets episode seeds and VLA noise."""
+    lfp: str | None = None
+    """A saved LFP directory (e.g. from ``vlasteer sft``): adds sync and async arms with its real latency
+    (its language, not the oracle's)."""
+    qwen_tiny: bool = False
+    """Add sync and async arms with the Qwen3-VL LFP on a tiny random checkpoint (latency path only)."""
+    qwen_dir: str | None = None
+    """Where to write the tiny Qwen3-VL checkpoint (None: a temporary directory, removed afterwards)."""
+    json: str | None = None
+    """Write the results here."""
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1 or self.batch_size < 1 or self.repeats < 1:
+            raise ConfigError("episodes, batch_size and repeats must each be at least 1")
+        if self.tasks is not None and self.tasks < 1:
+            raise ConfigError(f"tasks must be at least 1 (or omitted for all), got {self.tasks}")
+        if self.qwen_dir is not None and not self.qwen_tiny:
+            raise ConfigError("qwen_dir is only used with --qwen-tiny; add it or drop --qwen-dir")
+
+
 def _mean(xs) -> float:
     xs = [x for x in xs if x is not None and math.isfinite(x)]
     return float(np.mean(xs)) if xs else math.nan
 
 
-def _real_lfp(lfp, name: str):
+def real_lfp(lfp: Any, name: str) -> Any:
+    """The real LFP arm ``name`` runs: ``lfp[name]`` from a dict of loaded LFPs, or ``lfp`` itself."""
     if isinstance(lfp, dict):
         if name not in lfp:
             raise KeyError(f"no LFP loaded for arm {name!r} (loaded: {sorted(lfp)})")
@@ -163,7 +209,7 @@ def run_arm(
     else:
         source = steered_source(
             SteerConfig(variant="NR", mode=arm, fallback=False),
-            _real_lfp(lfp, latency) if isinstance(latency, str) else OracleReplayLFP(latency or 0.0),
+            real_lfp(lfp, latency) if isinstance(latency, str) else OracleReplayLFP(latency or 0.0),
             gate or always_steer,
         )
     vla.reset_counts()
