@@ -20,6 +20,10 @@ from vlasteer.phases.best_arm import Pull
 from vlasteer.phases.best_arm import kl_bounds
 from vlasteer.phases.best_arm import load_search
 from vlasteer.phases.best_arm import make_search
+from vlasteer.phases.search_efficiency import BanditArgs
+from vlasteer.phases.search_efficiency import e8_bandits
+from vlasteer.phases.search_efficiency import format_e8
+from vlasteer.phases.search_efficiency import methods
 
 CANDIDATES = [f"seq{i:02d}" for i in range(16)]
 
@@ -306,19 +310,11 @@ def test_config_is_a_cli():
     assert (config.method, config.budget, config.initial_rollouts) == ("lucb", 300, 25)
 
 
-def test_e8_benchmark_runs_and_writes_json(tmp_path, capsys, monkeypatch):
-    import importlib.util
-    import sys
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[2] / "bench" / "search_efficiency.py"
-    spec = importlib.util.spec_from_file_location("search_efficiency", path)
-    bench = importlib.util.module_from_spec(spec)
-    monkeypatch.setitem(sys.modules, spec.name, bench)  # dataclasses look their module up there
-    spec.loader.exec_module(bench)
-    out = tmp_path / "e8.json"
-    assert bench.main(["--reps", "2", "--scenarios", "clear", "--json", str(out)]) == 0
-    data = json.loads(out.read_text())
-    assert {r["method"] for r in data["rows"]} == set(bench.methods())
-    assert "clear" in data["verdicts"]
-    assert "P(best)" in capsys.readouterr().out
+def test_e8_benchmark_compares_every_method_on_each_scenario():
+    rows, verdicts = e8_bandits(BanditArgs(reps=2, scenarios=("clear",)))
+    assert {r["method"] for r in rows} == set(methods())
+    assert {r["scenario"] for r in rows} == {"clear"}
+    assert all(0.0 <= r["hit"] <= 1.0 and r["spent"] > 0 for r in rows)
+    assert set(verdicts) == {"clear"}
+    assert isinstance(verdicts["clear"]["met"], bool)
+    assert "P(best)" in format_e8(rows, verdicts)
