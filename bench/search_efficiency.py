@@ -16,6 +16,8 @@ within 0.05 of the best), mean simple regret (best mean − chosen mean), and th
 bias of the chosen candidate's Δ̂ (Δ̂ − Δ), each with its standard error over repetitions. The
 target from issue 6 is the adaptive method matching successive halving's selection quality with
 at most half of its rollouts; the summary states whether it did, from paired differences.
+
+The experiment lives in ``vlasteer.phases.search_efficiency``; this script is its CLI.
 """
 
 from __future__ import annotations
