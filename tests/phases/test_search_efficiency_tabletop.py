@@ -1,4 +1,4 @@
-"""bench/search_efficiency_tabletop.py: E8's repeated-search analysis and its resumable pool builder."""
+"""E8 on the tabletop (``phases/search_pools.py``, ``phases/search_replay.py``): repeated-search analysis, pool builder."""
 
 from __future__ import annotations
 
