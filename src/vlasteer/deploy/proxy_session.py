@@ -8,20 +8,19 @@ from __future__ import annotations
 
 import logging
 import time
-from typing import TYPE_CHECKING
 from typing import Any
+from typing import Protocol
 
 import numpy as np
 import websockets
 
+from vlasteer.deploy.jsonl_log import JsonlLog
 from vlasteer.deploy.lfp_view import lfp_view
+from vlasteer.deploy.proxy_config import ProxyConfig
 from vlasteer.deploy.steer import Steerer
 from vlasteer.vlas.openpi import protocol
 from vlasteer.vlas.openpi.server import RequestError
 from vlasteer.vlas.openpi.server import parse_frame
-
-if TYPE_CHECKING:
-    from vlasteer.deploy.proxy import SteeringProxy
 
 # The server's logger name, so operators filter one name for the whole proxy.
 logger = logging.getLogger("vlasteer.deploy.proxy")
@@ -31,10 +30,21 @@ EPISODE_START_KEY = "vlasteer/episode_start"
 TIMING_KEY = "proxy_timing"
 
 
+class ProxyHost(Protocol):
+    """What a session needs of the server that accepted it (``proxy.SteeringProxy``)."""
+
+    config: ProxyConfig
+    limits: protocol.WireLimits
+    log: JsonlLog
+    upstream_url: str
+
+    def send_error(self, connection: Any, text: str) -> None: ...
+
+
 class Session:
     """One client connection: its own upstream connection and its own episode state (slot 0)."""
 
-    def __init__(self, proxy: SteeringProxy, cid: int, client: Any, upstream: Any, steerer: Steerer) -> None:
+    def __init__(self, proxy: ProxyHost, cid: int, client: Any, upstream: Any, steerer: Steerer) -> None:
         self.proxy = proxy
         self.cid = cid
         self.client = client
