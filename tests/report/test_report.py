@@ -380,5 +380,7 @@ def test_report_and_summary_state_the_sealed_runs_of_this_code_s_lineage(tmp_pat
     assert "sealed-run ledger: this commit's lineage has made 3 sealed runs (L)" in capsys.readouterr().out
     assert cli.main(["report", "--run", str(run)]) == 0
     md = (run / "report" / "report.md").read_text()
-    assert re.search(r"seed block: [^;]+; sealed-run ledger: this commit's lineage has made 3 sealed runs", md)
+    assert re.search(
+        r"seed block: [^;]+; sealed-run ledger: this commit's lineage has made 3 sealed runs", md
+    )
     assert "made 3 sealed runs" in (run / "report" / "report.html").read_text()

@@ -18,8 +18,10 @@ import json
 import shutil
 import sys
 import time
+from collections.abc import Callable
 from collections.abc import Sequence
 from functools import partial
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -35,6 +37,9 @@ from vlasteer.phases.rundir import stage_seed
 from vlasteer.phases.schema import parse_context
 from vlasteer.phases.search import context_id
 from vlasteer.phases.search import sft_closed_loop
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 
 def sequence_digest(sequence: list[str]) -> str:
@@ -79,11 +84,13 @@ def collect(run: RunDir, prefix: str = "rft") -> dict:
         if e.get("best_source") == "sft_closed_loop":
             # π^SFT's own closed loop won: distil its successful rollouts (expert iteration on π^SFT)
             source, digest = sft_closed_loop(run)
+            kind = "sft_closed_loop"
         else:
             # ℓ*'s digest is in the name: a redone search that picks another ℓ* never reuses these
             source = partial(OpenLoopSequence, tuple(e["best_sequence"]))
             digest = sequence_digest(e["best_sequence"])
-        state[(e["task"], e["context"])] = {"source": source, "digest": digest, "jobs": []}
+            kind = "l_star_open_loop"
+        state[(e["task"], e["context"])] = {"source": source, "digest": digest, "kind": kind, "jobs": []}
     for r in range(c.rft.max_rounds):
         jobs = []
         for (task, context), st in state.items():
@@ -101,20 +108,55 @@ def collect(run: RunDir, prefix: str = "rft") -> dict:
                         EpisodeSpec(task, condition, first + r * size + i, perturbation) for i in range(size)
                     ),
                     rollout=rollout,
-                    meta={"stage": "rft", "source": "l_star_open_loop"},
+                    meta={"stage": "rft", "source": st["kind"]},
                 )
             )
             st["jobs"].append(jobs[-1].name)
         if not jobs:
             break
         run.run_jobs(jobs)
+    pairs = [(task, context, run.episodes_of(st["jobs"])) for (task, context), st in state.items()]
+    rows, per_pair = d_rft_rows(pairs, want, run.store.load_steps)
+    for entry in per_pair:
+        if entry["successful"] < want:
+            print(
+                f"rft: only {entry['successful']} of {want} successful rollouts of ℓ* for {entry['task']} @ "
+                f"{entry['context']} after {c.rft.max_rounds} rounds; training on what there is",
+                file=sys.stderr,
+            )
+    if not rows and kept:
+        raise VlasteerError(
+            "no rollout of any ℓ* succeeded, so D_RFT is empty; raise rft.max_rounds or rft.round_size"
+        )
+    if rows:
+        LanguageDataset.from_rows(rows).save(run.dataset("rft"))
+    skipped = [
+        {"task": e["task"], "context": e["context"], "delta_hat": e["delta_hat"]}
+        for e in results["searches"]
+        if e not in kept
+    ]
+    info = {"rows": len(rows), "pairs": per_pair, "distil": c.rft.distil, "not_distilled": skipped}
+    write_json(run.path("datasets", "D_rft.json"), info)
+    return info
+
+
+def d_rft_rows(
+    pairs: Sequence[tuple[str, str, pd.DataFrame]],
+    want: int,
+    load_steps: Callable[[str], dict[str, np.ndarray]],
+) -> tuple[list[dict], list[dict]]:
+    """D_RFT rows and the per-pair summary from each (task, context)'s stored ℓ* episodes.
+
+    The first ``want`` successful episodes with recorded steps (by job, then index) give one row per replan
+    step t: (o_t, the episode's instruction, ℓ*_t), o_t being step t·h of the stored steps (h = replan_steps).
+    """
     rows, per_pair = [], []
-    for (task, context), st in state.items():
-        df = run.episodes_of(st["jobs"])
+    for task, context, df in pairs:
         episodes = df.sort_values(["job", "index"]).to_dict("records") if len(df) else []
-        good = [row for row in episodes if row["success"] and row.get("steps_path")][:want]
+        # a string path: the store reads a missing path back as None or, beside stored ones, as NaN
+        good = [row for row in episodes if row["success"] and isinstance(row.get("steps_path"), str)][:want]
         for k, row in enumerate(good):
-            steps = run.store.load_steps(row["key"])
+            steps = load_steps(row["key"])
             h = max(1, int(row["replan_steps"]))
             agent, wrist = steps["agent_image"][::h], steps["wrist_image"][::h]
             prompts = list(row["prompts"])
@@ -140,26 +182,7 @@ def collect(run: RunDir, prefix: str = "rft") -> dict:
                 "success_rate": float(np.mean([r["success"] for r in episodes])) if episodes else None,
             }
         )
-        if len(good) < want:
-            print(
-                f"rft: only {len(good)} of {want} successful rollouts of ℓ* for {task} @ {context} after "
-                f"{c.rft.max_rounds} rounds; training on what there is",
-                file=sys.stderr,
-            )
-    if not rows and kept:
-        raise VlasteerError(
-            "no rollout of any ℓ* succeeded, so D_RFT is empty; raise rft.max_rounds or rft.round_size"
-        )
-    if rows:
-        LanguageDataset.from_rows(rows).save(run.dataset("rft"))
-    skipped = [
-        {"task": e["task"], "context": e["context"], "delta_hat": e["delta_hat"]}
-        for e in results["searches"]
-        if e not in kept
-    ]
-    info = {"rows": len(rows), "pairs": per_pair, "distil": c.rft.distil, "not_distilled": skipped}
-    write_json(run.path("datasets", "D_rft.json"), info)
-    return info
+    return rows, per_pair
 
 
 def run_rft(run: RunDir, prefix: str = "rft") -> dict:
