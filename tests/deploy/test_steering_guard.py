@@ -3,6 +3,7 @@ and the gate and the LFP of one request share one budget."""
 
 from __future__ import annotations
 
+import re
 import threading
 import time
 
@@ -59,7 +60,8 @@ def test_an_overrun_falls_back_fast_and_later_calls_do_not_pile_up():
                 assert guard.call("LFP", hang, lambda why: reasons.append(why) or "fb") == "fb"
             assert time.perf_counter() - t0 < 0.3
         assert len(calls) == 1  # the hung call keeps the one worker; the next ones fail fast
-        assert reasons[0] == "timeout (did not answer within 50 ms)"
+        # the budget left when the call starts: 50 ms, less what a loaded scheduler took before it
+        assert re.fullmatch(r"timeout \(did not answer within [1-5]?\d ms\)", reasons[0])
         assert all(
             r == "timeout (still running an earlier call that overran its budget)" for r in reasons[1:]
         )
@@ -71,7 +73,10 @@ def test_without_fallback_an_overrun_is_a_language_source_error_naming_the_calle
     guard = CallGuard(30, fallback=False)
     release = threading.Event()
     try:
-        with guard.budget(), pytest.raises(LanguageSourceError, match=r"^gate did not answer within 30 ms$"):
+        with (
+            guard.budget(),
+            pytest.raises(LanguageSourceError, match=r"^gate did not answer within [1-3]?\d ms$"),
+        ):
             guard.call("gate", lambda: release.wait(10.0), lambda why: None)
     finally:
         release.set()
