@@ -256,13 +256,22 @@ class FakeChatServer:
                 with fake._lock:
                     fake.in_flight += 1
                     fake.max_in_flight = max(fake.max_in_flight, fake.in_flight)
-                try:
-                    self._answer(fake._next_reply(body), body)
-                finally:
-                    with fake._lock:
-                        fake.in_flight -= 1
+                done = threading.Event()
 
-            def _answer(self, reply: Reply, body: dict[str, Any]) -> None:
+                def finished() -> None:
+                    # a request stops being "in flight" before its last byte goes out: once the client has
+                    # it, the client may send its next request at once, before this thread runs again
+                    if not done.is_set():
+                        done.set()
+                        with fake._lock:
+                            fake.in_flight -= 1
+
+                try:
+                    self._answer(fake._next_reply(body), body, finished)
+                finally:
+                    finished()
+
+            def _answer(self, reply: Reply, body: dict[str, Any], finished: Callable[[], None]) -> None:
                 if reply.kind == "slow":
                     # Sleep in small steps so that a stopping server does not wait out the whole delay.
                     end = time.monotonic() + reply.delay_s
@@ -271,7 +280,9 @@ class FakeChatServer:
                     assert reply.then is not None
                     reply = reply.then
                 if reply.kind == "text":
-                    self._send(200, completion_body(reply.content, body.get("model", "fake")))
+                    payload = completion_body(reply.content, body.get("model", "fake"))
+                    finished()
+                    self._send(200, payload)
                 elif reply.kind == "drip":
                     payload = completion_body(reply.content, body.get("model", "fake"))
                     self.send_response(200)
@@ -282,11 +293,14 @@ class FakeChatServer:
                     for start in range(0, len(payload), 8):
                         if fake._stopped.is_set():
                             break
+                        if start + 8 >= len(payload):
+                            finished()
                         self.wfile.write(payload[start : start + 8])
                         self.wfile.flush()
                         time.sleep(reply.delay_s)
                     self.close_connection = True
                 elif reply.kind in ("status", "raw"):
+                    finished()
                     self._send(reply.code, reply.body, reply.headers)
                 elif reply.kind in ("hang_up", "die"):
                     self.close_connection = True
