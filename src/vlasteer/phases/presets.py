@@ -92,15 +92,20 @@ def _demo() -> PipelineConfig:
         # two on-policy narration rounds: π^SFT's closed-loop label accuracy on CubeSort 0.47 -> 0.77 after one
         # (docs/lfp.md, "On-policy narration")
         sft=SFTConfig(train=replace(train_preset("builtin", "sft"), max_steps=250), onpolicy_rounds=2),
+        # π^SFT closed loop is an arm of the search, and RFT distils only contexts whose Δ̂(ℓ*) has a positive
+        # lower 95 % bound: on the development block π^RFT (never refusing) then gains +11.0 pp [+2.8, +19.1]
+        # over the VLA, where distilling every ℓ* gained −0.5 [−9.1, +8.1] (docs/lfp.md, the ablation table)
         search=SearchConfig(
             candidates=6,
             arm=BestArmConfig(initial_rollouts=8, keep_top=3, extra_rollouts=12, base_rollouts=24),
+            sft_arm=True,
         ),
         rft=RFTConfig(
             rollouts=10,
             round_size=24,
             max_rounds=3,
             train=replace(train_preset("builtin", "rft"), max_steps=80),
+            distil="lcb",
         ),
         # the gate learns π^RFT's own improvement: with the search's Δ̂ of ℓ* it let π^RFT steer where it
         # hurt (docs/lfp.md, "What the head should predict"); 48 + 48 rollouts per task, about 2 minutes
@@ -142,7 +147,8 @@ def _libero_ood() -> PipelineConfig:
         narrate=NarrateConfig(narrator="vlm"),
         sft=SFTConfig(backend="qwen3vl", model="", train=train_preset("qwen3vl", "sft")),
         search=SearchConfig(contexts=(f"{scene}/nominal",), candidates=16, perturber="llm"),
-        rft=RFTConfig(rollouts=50, train=train_preset("qwen3vl", "rft")),
+        # the paper trains "only on language sequences with positive expected improvement"
+        rft=RFTConfig(rollouts=50, train=train_preset("qwen3vl", "rft"), distil="positive"),
         # held out from π^RFT and ψ (both trained in visual_viewpoint on the nominal instruction)
         calibrate=CalibrateConfig(
             conditions=("visual_scene", "visual_scene_viewpoint"),
