@@ -680,3 +680,27 @@ def fit(
         seconds=time.perf_counter() - t0,
         checkpoint_dir=None if ckpt_root is None else str(ckpt_root),
     )
+
+
+class TrainsWithFit:
+    """``LanguagePolicy.train`` through the one training loop (``fit``), shared by every backend; a
+    backend only names its progress bar (``train_desc``)."""
+
+    train_desc = "train LFP"
+
+    def train(
+        self,
+        dataset: LanguageDataset,
+        hyperparameters: TrainConfig,
+        *,
+        checkpoint_dir: str | Path | None = None,
+        progress: bool = True,
+    ) -> TrainSummary:
+        return fit(
+            self,
+            dataset,
+            hyperparameters,
+            checkpoint_dir=checkpoint_dir,
+            progress=progress,
+            desc=self.train_desc,
+        )

@@ -50,12 +50,9 @@ from torch.nn import functional as F
 from vlasteer.environment import Observation
 from vlasteer.errors import ConfigError
 from vlasteer.errors import VlasteerError
-from vlasteer.language_policy import LanguageDataset
-from vlasteer.language_policy import TrainConfig
-from vlasteer.language_policy import TrainSummary
+from vlasteer.language_policy import TrainsWithFit
 from vlasteer.language_policy import check_inputs
 from vlasteer.language_policy import clean_line
-from vlasteer.language_policy import fit
 from vlasteer.language_policy import read_manifest
 from vlasteer.language_policy import write_manifest
 from vlasteer.lfps.builtin_decoder import Decoded
@@ -165,10 +162,11 @@ class WordPiece:
         return self._tok.decode(list(ids), skip_special_tokens=True)
 
 
-class BuiltinLFP:
+class BuiltinLFP(TrainsWithFit):
     """The built-in LFP (see the module docstring); implements ``vlasteer.language_policy.LanguagePolicy``."""
 
     backend = BACKEND
+    train_desc = "train built-in LFP"
 
     def __init__(
         self, config: BuiltinLFPConfig | None = None, *, tokenizer_file: str | Path | None = None
@@ -250,23 +248,6 @@ class BuiltinLFP:
                 h = self.net.decode(prompt, bos)[:, 0]
                 parts.append(h.float().cpu().numpy())
         return np.concatenate(parts).astype(np.float32)
-
-    def train(
-        self,
-        dataset: LanguageDataset,
-        hyperparameters: TrainConfig,
-        *,
-        checkpoint_dir: str | Path | None = None,
-        progress: bool = True,
-    ) -> TrainSummary:
-        return fit(
-            self,
-            dataset,
-            hyperparameters,
-            checkpoint_dir=checkpoint_dir,
-            progress=progress,
-            desc="train built-in LFP",
-        )
 
     def save(self, path: str | Path) -> Path:
         path = Path(path)

@@ -42,12 +42,9 @@ from torch.nn import functional as F
 from vlasteer.environment import Observation
 from vlasteer.errors import ConfigError
 from vlasteer.errors import VlasteerError
-from vlasteer.language_policy import LanguageDataset
-from vlasteer.language_policy import TrainConfig
-from vlasteer.language_policy import TrainSummary
+from vlasteer.language_policy import TrainsWithFit
 from vlasteer.language_policy import check_inputs
 from vlasteer.language_policy import clean_line
-from vlasteer.language_policy import fit
 from vlasteer.language_policy import read_manifest
 from vlasteer.language_policy import write_manifest
 
@@ -218,10 +215,11 @@ def _resolve_device_dtype(config: Qwen3VLLFPConfig) -> tuple[torch.device, torch
     return device, torch.bfloat16 if bf16_ok else torch.float32
 
 
-class Qwen3VLLFP:
+class Qwen3VLLFP(TrainsWithFit):
     """Qwen3-VL + LoRA (see the module docstring); implements ``vlasteer.language_policy.LanguagePolicy``."""
 
     backend = BACKEND
+    train_desc = "train Qwen3-VL LFP"
 
     def __init__(
         self,
@@ -343,23 +341,6 @@ class Qwen3VLLFP:
                 out = self.model(**enc, output_hidden_states=True, use_cache=False, logits_to_keep=1)
             parts.append(out.hidden_states[-1][:, -1].float().cpu().numpy())
         return np.concatenate(parts).astype(np.float32)
-
-    def train(
-        self,
-        dataset: LanguageDataset,
-        hyperparameters: TrainConfig,
-        *,
-        checkpoint_dir: str | Path | None = None,
-        progress: bool = True,
-    ) -> TrainSummary:
-        return fit(
-            self,
-            dataset,
-            hyperparameters,
-            checkpoint_dir=checkpoint_dir,
-            progress=progress,
-            desc="train Qwen3-VL LFP",
-        )
 
     def save(self, path: str | Path) -> Path:
         path = Path(path)
