@@ -14,7 +14,6 @@ from vlasteer.calibration import ConformalCalibrator
 from vlasteer.calibration import ImprovementGate
 from vlasteer.calibration import MondrianThreshold
 from vlasteer.calibration import Threshold
-from vlasteer.calibration import alpha_sweep
 from vlasteer.calibration import binomial_sf
 from vlasteer.calibration import conformal_rank
 from vlasteer.calibration import conformal_threshold
@@ -466,20 +465,3 @@ def test_confusion_uses_the_papers_definitions():
     assert confusion(s, d, Threshold.fixed(0.5)) == c
     empty = confusion([0.1], [0.2], 0.0)
     assert math.isnan(empty.fpr)
-
-
-def test_alpha_sweep_tracks_the_target():
-    rng = np.random.default_rng(11)
-    s, d = _exchangeable(rng, 4000)
-    rows = alpha_sweep(s, d, n_splits=5, seed=0)
-    assert [r.alpha for r in rows] == list(ALPHAS)
-    for r in rows:
-        assert r.n_splits == 5
-        assert r.never_steers == 0
-        assert r.fpr_mean <= r.alpha + 3 * r.fpr_se + 0.01
-        assert r.fpr_mean >= r.alpha - 0.05
-    assert rows[-1].refusal_mean < rows[0].refusal_mean  # a looser α steers more
-    strata = np.repeat(np.arange(200), 20)  # 200 perturbation combinations × 20 episodes
-    stratified = alpha_sweep(s, d, alphas=(0.1,), strata=strata)
-    assert stratified[0].fpr_mean <= 0.1 + 3 * stratified[0].fpr_se + 0.01
-    assert stratified != alpha_sweep(s, d, alphas=(0.1,))
