@@ -12,6 +12,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from vlasteer.lfps.qwen3vl import FALLBACK_CHAT_TEMPLATE
+
 SPECIAL_TOKENS = (
     "<|endoftext|>",
     "<|im_start|>",
@@ -37,15 +39,8 @@ CORPUS = (
     "move left, move right, open the gripper, close the gripper",
 )
 
-CHAT_TEMPLATE = (
-    "{% for message in messages %}<|im_start|>{{ message['role'] }}\n"
-    "{% if message['content'] is string %}{{ message['content'] }}{% else %}"
-    "{% for part in message['content'] %}"
-    "{% if part['type'] == 'image' %}<|vision_start|><|image_pad|><|vision_end|>"
-    "{% elif part['type'] == 'text' %}{{ part['text'] }}{% endif %}"
-    "{% endfor %}{% endif %}<|im_end|>\n{% endfor %}"
-    "{% if add_generation_prompt %}<|im_start|>assistant\n{% endif %}"
-)
+# the ChatML layout the backend falls back to; the tiny checkpoint ships it as its own template
+CHAT_TEMPLATE = FALLBACK_CHAT_TEMPLATE
 
 
 def make_tiny_tokenizer(vocab_size: int = 400):
