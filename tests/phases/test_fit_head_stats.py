@@ -83,3 +83,63 @@ def test_contexts_are_told_apart_by_task_and_context_together():
     assert out["n_rows"] == 12
     assert "pearson" in out
     assert "context_pearson" in out
+
+
+def test_head_label_contexts_add_each_tasks_label_there_on_top_of_d_deltas(tmp_path, monkeypatch):
+    """``head_labels.contexts``: π^RFT's Δ̂ is measured in each extra context for every D_Δ task, once."""
+    import vlasteer.phases.fit_head as fit_head
+    from vlasteer.phases.rundir import RunDir
+    from vlasteer.phases.schema import HeadLabelConfig
+    from vlasteer.phases.schema import PipelineConfig
+
+    asked = []
+
+    def fake_paired_delta(run, stage, combos, n, prefix, steered_prefix=None):
+        asked.extend(combos)
+        return [
+            combo(task, 0.1, 0.6, 0.5, n, n, [100 + i for i in range(n)])
+            | {"condition": c, "perturbation": p}
+            for c, p, task in combos
+        ]
+
+    monkeypatch.setattr(fit_head, "paired_delta", fake_paired_delta)
+    monkeypatch.setattr("vlasteer.phases.rundir.lfp_digest", lambda path: "d1")
+    (tmp_path / "checkpoints" / "rft").mkdir(parents=True)
+    labels = HeadLabelConfig(source="rft", rollouts=2, contexts=("viewpoint/sood1", "viewpoint/nominal"))
+    run = RunDir(PipelineConfig(run=tmp_path, head_labels=labels, progress=False))
+    d_delta = [
+        {
+            "task": t,
+            "condition": "viewpoint",
+            "perturbation": "nominal",
+            "context": "viewpoint/nominal",
+            "seed": 1,
+        }
+        for t in ("cube_sort", "mug_plate")
+    ]
+    rows = fit_head.rft_delta_rows(run, d_delta)
+    assert asked == [
+        ("viewpoint", "nominal", "cube_sort"),
+        ("viewpoint", "nominal", "mug_plate"),
+        ("viewpoint", "sood1", "cube_sort"),
+        ("viewpoint", "sood1", "mug_plate"),
+    ]  # viewpoint/nominal is D_Δ's own context: measured once
+    contexts = {(r["task"], r["context"]) for r in rows}
+    assert contexts == {
+        (t, c) for t in ("cube_sort", "mug_plate") for c in ("viewpoint/nominal", "viewpoint/sood1")
+    }
+    assert len(rows) == 4 * 2
+
+
+def test_head_label_contexts_need_the_rft_labels_and_real_names():
+    from vlasteer.errors import ConfigError
+    from vlasteer.errors import UnknownNameError
+    from vlasteer.phases.schema import HeadLabelConfig
+    from vlasteer.phases.schema import PipelineConfig
+
+    with pytest.raises(ConfigError, match=r"head_labels\.source rft"):
+        HeadLabelConfig(source="search", contexts=("viewpoint/sood1",))
+    with pytest.raises(ConfigError, match="viewpoint/sood1"):
+        HeadLabelConfig(source="rft", contexts=("viewpoint/sood1/x",))
+    with pytest.raises(UnknownNameError, match="nosuchscene"):
+        PipelineConfig(head_labels=HeadLabelConfig(source="rft", contexts=("nosuchscene/sood1",)))

@@ -54,10 +54,17 @@ def specs_of(rows: Sequence[dict]) -> list[EpisodeSpec]:
 def rft_delta_rows(run: RunDir, rows: Sequence[dict]) -> list[dict]:
     """D_Δ relabelled: per (task, context) of ``rows``, π^RFT's closed-loop Δ̂ against the task instruction."""
     from vlasteer.phases.rundir import lfp_digest
+    from vlasteer.phases.schema import parse_context
 
     n = run.config.head_labels.rollouts
     combos = list(dict.fromkeys((r["condition"], r["perturbation"], r["task"]) for r in rows))
     context = {(r["condition"], r["perturbation"], r["task"]): r["context"] for r in rows}
+    for extra in run.config.head_labels.contexts:  # head_labels.contexts: each task's Δ̂ there too
+        cond, pert = parse_context(extra)
+        for task in dict.fromkeys(r["task"] for r in rows):
+            if (cond, pert, task) not in context:
+                combos.append((cond, pert, task))
+                context[(cond, pert, task)] = f"{cond}/{pert}"
     print(
         f"fit-head: measuring π^RFT's improvement on {len(combos)} (task, context) x {n} (steered + base)",
         file=sys.stderr,
@@ -122,7 +129,12 @@ def run_fit_head(run: RunDir) -> dict:
             6,
             "fit-head",
             "π^RFT's own Δ̂ on D_Δ's contexts, then the MLP head (π^RFT features of o_0)",
-            rollouts=2 * run.config.head_labels.rollouts * len({(r["task"], r["context"]) for r in rows}),
+            rollouts=2
+            * run.config.head_labels.rollouts
+            * (
+                len({(r["task"], r["context"]) for r in rows})
+                + len(run.config.head_labels.contexts) * len({r["task"] for r in rows})
+            ),
         )
         rows = rft_delta_rows(run, rows)
         write_json(run.path("datasets", "D_delta_rft.json"), {"rows": rows})

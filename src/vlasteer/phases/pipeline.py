@@ -152,24 +152,27 @@ def run_pipeline(run: RunDir, ledger: Path | None = None, command: Sequence[str]
     done = run.stages()
     if any(stage not in done for stage in STAGES[:-1]):  # the report needs no outside service
         run_preflight(run)  # before any rollout: a dead server fails in seconds, not hours in
-    for i, stage in enumerate(STAGES, start=1):
-        if stage in done:
-            print(
-                f"[{i}/9] {stage}: finished earlier ({done[stage].get('seconds', 0):.0f} s), skipped",
-                file=sys.stderr,
-            )
-        else:
-            t0 = time.perf_counter()
-            functions[stage](run)
-            took[stage] = time.perf_counter() - t0
-        if stage == "evaluate" and ledger is not None:
-            record_final(run, ledger, command)
-        if stage == run.config.stop_after:
-            print(
-                f"pipeline: stopped after {stage} (--stop-after); rerun without it to continue",
-                file=sys.stderr,
-            )
-            break
+    try:  # one executor (a process pool keeps its workers) for every stage
+        for i, stage in enumerate(STAGES, start=1):
+            if stage in done:
+                print(
+                    f"[{i}/9] {stage}: finished earlier ({done[stage].get('seconds', 0):.0f} s), skipped",
+                    file=sys.stderr,
+                )
+            else:
+                t0 = time.perf_counter()
+                functions[stage](run)
+                took[stage] = time.perf_counter() - t0
+            if stage == "evaluate" and ledger is not None:
+                record_final(run, ledger, command)
+            if stage == run.config.stop_after:
+                print(
+                    f"pipeline: stopped after {stage} (--stop-after); rerun without it to continue",
+                    file=sys.stderr,
+                )
+                break
+    finally:
+        run.close()
     if ledger is not None and not run.finished("evaluate"):
         print(
             "ledger: evaluate has not finished, so nothing sealed was measured yet; rerun with --final to "

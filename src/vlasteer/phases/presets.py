@@ -16,6 +16,7 @@ The fields and what they mean are in ``phases/schema.py``.
 
 from __future__ import annotations
 
+import os
 from dataclasses import replace
 from pathlib import Path
 
@@ -83,11 +84,21 @@ def _quick() -> PipelineConfig:
     )
 
 
+def _cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
 def _demo() -> PipelineConfig:
-    # sized so the whole demo fits in about 20 minutes on 2 shared CPU cores (docs/pipeline.md)
+    # sized so the whole demo fits in about 20 minutes on 2 CPU cores (docs/pipeline.md)
     return PipelineConfig(
         run=Path("runs/demo"),
         batch_size=64,
+        # 2 process workers ran an evaluation-like mix 1.60x as fast as 1 (docs/results/executor_scaling.json);
+        # results are the same on every executor (tests/rollouts/test_executor.py)
+        executor="process" if _cores() >= 2 else "inprocess",
         exp=ExpConfig(rollouts=16),
         # two on-policy narration rounds: π^SFT's closed-loop label accuracy on CubeSort 0.47 -> 0.77 after one
         # (docs/lfp.md, "On-policy narration")
@@ -109,14 +120,21 @@ def _demo() -> PipelineConfig:
         ),
         # the gate learns π^RFT's own improvement: with the search's Δ̂ of ℓ* it let π^RFT steer where it
         # hurt (docs/lfp.md, "What the head should predict"); 48 + 48 rollouts per task, about 2 minutes
-        head_labels=HeadLabelConfig(source="rft", rollouts=48),
+        # ... and learns it in the training scene under the nominal instruction and two paraphrase families, so
+        # it sees where steering helps (paraphrases the VLA fails) instead of one label per task: on the
+        # development block its leave-one-context-out r went from -0.17 (7 contexts) to 0.78 (21), and
+        # RFT - NR from +2.4 pp [-2.1, +6.9] to +5.1 [+0.9, +9.2] (docs/lfp.md, "Head labels in more contexts")
+        head_labels=HeadLabelConfig(
+            source="rft", rollouts=48, contexts=("viewpoint/sood1", "viewpoint/sood2")
+        ),
         calibrate=CalibrateConfig(perturbations=("sood1", "sood2"), rollouts=5),
         evaluate=EvaluateConfig(
             methods=("vla", "vla_sft", "base", "sft", "rft", "cp", "nr"),
             conditions=("nominal", "viewpoint", "distractors", "viewpoint_distractors"),
             perturbations=("nominal", "sood3"),
-            rollouts=3,  # 4 took the demo to 20:56 with the head-label rollouts (README)
-            compose_rollouts=4,
+            # 6 x 8 combinations = 336 paired episodes per method on the training tasks (the power target)
+            rollouts=6,
+            compose_rollouts=12,
             # E3, E5, E6 sized to add about 3 minutes (docs/pipeline.md)
             ablation=AblationConfig(enabled=True, tasks=("cube_sort", "marker_block"), rollouts=4),
             scaling=ScalingConfig(sizes=(3, 10), rollouts=2),

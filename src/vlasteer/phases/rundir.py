@@ -22,12 +22,14 @@ come from the store, trained checkpoints are reused), so a killed stage rerun re
 
 from __future__ import annotations
 
+import atexit
 import hashlib
 import json
 import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from dataclasses import field
 from functools import cached_property
 from functools import partial
 from pathlib import Path
@@ -116,6 +118,7 @@ class RunDir:
     """Paths and bookkeeping of one run directory."""
 
     config: PipelineConfig
+    _executor: Any = field(default=None, init=False, repr=False, compare=False)
 
     @property
     def root(self) -> Path:
@@ -195,14 +198,46 @@ class RunDir:
     # -- rollouts -----------------------------------------------------------------------------------
 
     def executor(self):
-        from vlasteer.rollouts.executor import make_executor
+        """The run's one executor, started on first use and kept until ``close`` (or the process exits).
 
-        c = self.config
-        if c.executor == "process":
-            return make_executor("process", max_workers=c.workers)
-        if c.executor == "ray":
-            return make_executor("ray", address=c.ray_address or None)
-        return make_executor("inprocess")
+        A process pool's workers keep their env and VLA between calls (``rollouts.executor._cached``), so one
+        pool for the whole pipeline pays the spawn, imports and model loading once per worker, not once per
+        ``run_jobs`` call (about 10 s each on 2 cores, a dozen calls per run).
+        """
+        if self._executor is None:
+            from vlasteer.rollouts.executor import make_executor
+
+            c = self.config
+            if c.executor == "process":
+                self._executor = make_executor("process", max_workers=c.workers)
+            elif c.executor == "ray":
+                self._executor = make_executor("ray", address=c.ray_address or None)
+            else:
+                self._executor = make_executor("inprocess")
+            if c.executor != "inprocess":
+                atexit.register(self.close)
+        return self._executor
+
+    def close(self) -> None:
+        """Shut the run's executor down (its worker processes or local Ray); the next ``run_jobs`` starts a new one."""
+        executor, self._executor = self._executor, None
+        shutdown = getattr(executor, "shutdown", None)
+        if shutdown is not None:
+            atexit.unregister(self.close)
+            shutdown()
+
+    def with_config(self, config: PipelineConfig) -> RunDir:
+        """The same run under another config (a search variant), sharing this run's episode store and executor."""
+        other = RunDir(config)
+        other.__dict__["store"] = self.store
+        other._executor = self.executor()
+        return other
+
+    def __enter__(self) -> RunDir:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
 
     @property
     def benchmark(self):
@@ -237,13 +272,7 @@ class RunDir:
 
         if not jobs:
             return []
-        executor = self.executor()
-        try:
-            return run_jobs(executor, jobs, store=self.store, progress=self.config.progress)
-        finally:
-            shutdown = getattr(executor, "shutdown", None)
-            if shutdown is not None and self.config.executor != "inprocess":
-                shutdown()
+        return run_jobs(self.executor(), jobs, store=self.store, progress=self.config.progress)
 
 
 def header(index: int, stage: str, what: str, rollouts: int = 0, train_steps: int = 0) -> None:

@@ -205,9 +205,20 @@ class HeadLabelConfig:
     "What the head should predict")."""
     rollouts: int = 24
     """rft only: π^RFT closed-loop and base rollouts per (task, context), on fresh seeds."""
+    contexts: tuple[str, ...] = ()
+    """rft only, beyond the paper: more CONDITION/PERTURBATION contexts where each task's π^RFT Δ̂ is measured
+    too, so the head sees how steering's effect changes with the instruction and the scene instead of one
+    label per task (empty: D_Δ's contexts only, the search's)."""
 
     def __post_init__(self) -> None:
         _positive(self, "rollouts")
+        for c in self.contexts:
+            parse_context(c)
+        if self.contexts and self.source != "rft":
+            raise ConfigError(
+                "head_labels.contexts needs head_labels.source rft: the search's labels exist only where it "
+                "searched (add the contexts to search.contexts instead)"
+            )
 
 
 @dataclass(frozen=True)
@@ -381,7 +392,7 @@ class PipelineConfig:
         env = self.env
         _check_names("task in exp.tasks", self.exp.tasks, bench.tasks, env)
         _check_names("exp.condition", (self.exp.condition,), bench.conditions, env)
-        for context in self.search.contexts:
+        for context in self.search.contexts + self.head_labels.contexts:
             parse_context(context, env)
         _check_names("condition in calibrate.conditions", self.calibrate.conditions, bench.conditions, env)
         _check_names(

@@ -220,9 +220,9 @@ def results_path(run: RunDir) -> Path:
 
 def variant(run: RunDir, mode: str) -> RunDir:
     """The same run searching in another mode (sharing its episode store)."""
-    other = RunDir(dataclasses.replace(run.config, search=dataclasses.replace(run.config.search, mode=mode)))
-    other.__dict__["store"] = run.store
-    return other
+    return run.with_config(
+        dataclasses.replace(run.config, search=dataclasses.replace(run.config.search, mode=mode))
+    )
 
 
 def run_search(run: RunDir) -> dict[str, Any]:

@@ -57,8 +57,9 @@ def experiment_e5(run: RunDir) -> Experiment:
     for name, mode in VARIANTS.items():
         other = variant(run, mode)
         if mode != c.search.mode:  # the ablation searches cover only E5's tasks
-            other = RunDir(dataclasses.replace(other.config, exp=dataclasses.replace(c.exp, tasks=tasks)))
-            other.__dict__["store"] = run.store
+            other = run.with_config(
+                dataclasses.replace(other.config, exp=dataclasses.replace(c.exp, tasks=tasks))
+            )
         path = results_path(other)
         summary = json.loads(path.read_text()) if path.is_file() else None
         found = {(s["task"], s["context"]) for s in summary["searches"]} if summary else set()
