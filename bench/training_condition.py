@@ -11,8 +11,10 @@ Takes a finished run directory (``vlasteer demo`` or ``vlasteer pipeline``) and 
 them) that are the same for every method, so per-task differences are paired. Episodes go into the run's store under
 ``bench/training_condition/...``, so an interrupted run resumes.
 
-Reports per task and pooled: success ± s.e. per method, and the paired differences RFT − SFT and
-RFT − VLA with their s.e. (the s.e. of the mean of per-episode differences on shared seeds).
+Reports per task and pooled: success ± s.e. per method, and the paired differences RFT − SFT, RFT − VLA,
+SFT − VLA and CP − VLA (those whose methods ran) on shared seeds, each with its s.e., its paired 95 %
+interval (``vlasteer.stats.paired``: normal, or the bootstrap over seeds below its small-n cut-off) and
+the three-valued verdict of "the first beats the second".
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import math
 import sys
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -38,6 +41,8 @@ from vlasteer.phases.rundir import stage_seed
 from vlasteer.phases.snapshot import load_snapshot
 from vlasteer.rollouts.executor import Job
 from vlasteer.rollouts.rollout import RolloutConfig
+from vlasteer.stats.paired import paired_difference
+from vlasteer.stats.paired import verdict
 
 SEED_OFFSET = 40_000
 
@@ -47,11 +52,21 @@ def rate(x: np.ndarray) -> dict[str, float]:
     return {"rate": p, "se": math.sqrt(p * (1 - p) / len(x)) if len(x) else math.nan, "n": len(x)}
 
 
-def paired(a: np.ndarray, b: np.ndarray) -> dict[str, float]:
+# (a, b) pairs reported per row when both methods ran: issue 14's acceptance reads rft − vla (held) and
+# sft − vla (not contradicted); cp − vla is the gated policy's
+COMPARISONS = (("rft", "sft"), ("rft", "vla"), ("sft", "vla"), ("cp", "vla"))
+
+
+def paired(a: np.ndarray, b: np.ndarray) -> dict[str, Any]:
+    """a − b on shared seeds: mean, s.e., the paired 95 % interval and its three-valued verdict (a beats b)."""
     d = a.astype(float) - b.astype(float)
+    ci = paired_difference(a.astype(float), b.astype(float))
     return {
         "diff": float(d.mean()),
         "se": float(d.std(ddof=1) / math.sqrt(len(d))) if len(d) > 1 else math.nan,
+        "ci95": [ci.lo, ci.hi],
+        "interval": ci.method,
+        "verdict": verdict(ci),
     }
 
 
@@ -102,9 +117,9 @@ def main() -> int:
         vec = {m: np.concatenate([outcome[(m, t)] for t in tasks]) for m in methods}
         ok = np.all([~np.isnan(v) for v in vec.values()], axis=0)
         row = {"task": task, **{m: rate(vec[m][ok]) for m in methods}}
-        for other in ("sft", "vla"):
-            if "rft" in vec and other in vec:
-                row[f"rft_minus_{other}"] = paired(vec["rft"][ok], vec[other][ok])
+        for a, b in COMPARISONS:
+            if a in vec and b in vec:
+                row[f"{a}_minus_{b}"] = paired(vec[a][ok], vec[b][ok])
         rows.append(row)
     out = {
         "run": str(args.run),
@@ -116,11 +131,14 @@ def main() -> int:
         "methods": methods,
         "rows": rows,
     }
-    header = ["task", *methods] + [k for k in ("rft_minus_sft", "rft_minus_vla") if k in rows[0]]
+    header = ["task", *methods] + [f"{a}_minus_{b}" for a, b in COMPARISONS if f"{a}_minus_{b}" in rows[0]]
     print("| " + " | ".join(header) + " |\n|" + "---|" * len(header))
     for r in rows:
         cells = [r["task"]] + [f"{100 * r[m]['rate']:.1f} ± {100 * r[m]['se']:.1f}" for m in methods]
-        cells += [f"{100 * r[k]['diff']:+.1f} ± {100 * r[k]['se']:.1f}" for k in header[1 + len(methods) :]]
+        cells += [
+            f"{100 * r[k]['diff']:+.1f} [{100 * r[k]['ci95'][0]:+.1f}, {100 * r[k]['ci95'][1]:+.1f}] {r[k]['verdict']}"
+            for k in header[1 + len(methods) :]
+        ]
         print("| " + " | ".join(cells) + " |")
     if args.json:
         write_json(args.json, out)
