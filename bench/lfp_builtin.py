@@ -126,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     preset = TRAIN_PRESETS["builtin-sft"]
     if cfg.epochs is not None:
         preset = dataclasses.replace(preset, epochs=cfg.epochs)
-    lfp = BuiltinLFP(BuiltinLFPConfig(copy=cfg.copy))
+    lfp = BuiltinLFP(BuiltinLFPConfig(copy=cfg.copy, output_vocabulary="full" if cfg.copy else "trained"))
     t0 = time.perf_counter()
     summary = lfp.train(train, preset)
     train_s = time.perf_counter() - t0

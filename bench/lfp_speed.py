@@ -11,6 +11,11 @@ Times are CPU milliseconds per call of this process on one torch thread (see ``t
 - the built-in LFP, ``uncached`` (the full-prefix decoder the LFP had before the cache,
   ``decode_tokens(kv_cache=False)``) against ``cached`` (``generate``), each call timed with the two
   interleaved (A, B, A, B, ...) so load from other processes falls on both; the median is reported;
+- for an LFP whose output layer scores its trained tokens (``output_ids``), the same two paths with
+  the same weights scoring the whole 30,522-token vocabulary, as every LFP did before
+  (``*_whole_vocab``); ``speedup_vs_before`` is uncached whole-vocabulary over ``generate`` now; and
+  one training step's forward and backward on 32 D_nar rows, over the trained tokens and over the
+  whole vocabulary (``train_step``; for LFPs whose output ids cover D_nar's targets);
 - for the untrained LFP (pi^Base: lines run to the 32-token cap) and for trained ones: with ``--run``
   that run's ``checkpoints/{base,sft,rft}``, otherwise one trained here for ``train_steps`` steps of the
   ``builtin-sft`` preset on the narrated rows;
@@ -95,7 +100,9 @@ def builtin_lfps(cfg: BenchConfig, rows) -> dict[str, Any]:
     if cfg.run is not None:
         names = [n for n in ("base", "sft", "rft") if (cfg.run / "checkpoints" / n).is_dir()]
         return {n: load(cfg.run / "checkpoints" / n, device="cpu") for n in names}
-    out = {"untrained": BuiltinLFP()}
+    untrained = BuiltinLFP()
+    untrained.extend_output_vocabulary(list(rows.target))  # as the pipeline builds π^Base
+    out = {"untrained": untrained}
     if cfg.train_steps:
         lfp = BuiltinLFP()
         preset = TRAIN_PRESETS["builtin-sft"]
@@ -149,16 +156,56 @@ def time_builtin(lfp, obs, tasks, repeats: int) -> dict[str, float]:
             lfp.set_training(False)
         return lfp.generate(obs, tasks)
 
-    return timed_pair(
-        {
-            "uncached": uncached,
-            "cached": cached,
-            "o0_not_shared": lambda: steered_first_step(share=False),
-            "o0_shared": lambda: steered_first_step(share=True),
-            "features": lambda: lfp.features(obs, tasks),
-        },
-        repeats,
-    )
+    calls = {
+        "uncached": uncached,
+        "cached": cached,
+        "o0_not_shared": lambda: steered_first_step(share=False),
+        "o0_shared": lambda: steered_first_step(share=True),
+        "features": lambda: lfp.features(obs, tasks),
+    }
+    if (
+        lfp.net.out_ids is not None
+    ):  # the same weights with the whole-vocabulary output layer: the cost before
+        calls["uncached_whole_vocab"] = lambda: whole_vocab(lfp, uncached)
+        calls["cached_whole_vocab"] = lambda: whole_vocab(lfp, cached)
+    return timed_pair(calls, repeats)
+
+
+def tokens_of(lfp, texts) -> set[int]:
+    return {i for row in lfp.tokenizer.encode(list(texts), lfp.config.max_target_tokens) for i in row}
+
+
+def whole_vocab(lfp, call):
+    """``call()`` with ``lfp``'s output layer scoring all 30,522 tokens, as it did before ``output_ids``."""
+    out_ids, lfp.net.out_ids = lfp.net.out_ids, None
+    try:
+        return call()
+    finally:
+        lfp.net.out_ids = out_ids
+
+
+def time_train_step(lfp, rows, repeats: int, batch: int = 32) -> dict[str, float]:
+    """CPU ms of one training step's forward and backward (``loss`` on ``batch`` rows of D_nar, then
+    ``backward``; no optimiser step, so the weights stay as they are) with the output layer over the
+    trained tokens and over the whole vocabulary."""
+    idx = np.random.default_rng(0).choice(len(rows), min(batch, len(rows)), replace=False)
+    part = rows.subset(idx)
+    obs, tasks, targets = part.observations(range(len(part))), list(part.task), list(part.target)
+
+    def step():
+        lfp.set_training(True)
+        try:
+            loss, _ = lfp.loss(obs, tasks, targets)
+            loss.backward()
+        finally:
+            lfp.net.zero_grad(set_to_none=True)
+            lfp.set_training(False)
+
+    import torch
+
+    with torch.random.fork_rng(devices=[]):  # dropout draws; the bench's other paths are deterministic
+        ms = timed_pair({"trained_vocab": step, "whole_vocab": lambda: whole_vocab(lfp, step)}, repeats)
+    return {**{f"{k}_ms": v for k, v in ms.items()}, "speedup": ms["whole_vocab"] / ms["trained_vocab"]}
 
 
 def bench_builtin(cfg: BenchConfig, rows) -> dict[str, Any]:
@@ -174,13 +221,29 @@ def bench_builtin(cfg: BenchConfig, rows) -> dict[str, Any]:
             entry[f"b{B}"] = {
                 **{f"{k}_ms": v for k, v in ms.items()},
                 "speedup": ms["uncached"] / ms["cached"],
+                # the decoder before both changes (no cache, whole vocabulary) against generate now
+                "speedup_vs_before": ms.get("uncached_whole_vocab", ms["uncached"]) / ms["cached"],
                 "o0_speedup": ms["o0_not_shared"] / ms["o0_shared"],
                 "mean_tokens": float(np.mean([len(t) for t in lfp.decode_tokens(obs, tasks).tokens])),
             }
+            before = (
+                f"   whole vocabulary: uncached {ms['uncached_whole_vocab']:7.1f} ms, cached"
+                f" {ms['cached_whole_vocab']:7.1f} ms; before -> now x{entry[f'b{B}']['speedup_vs_before']:.2f}"
+                if "uncached_whole_vocab" in ms
+                else ""
+            )
             print(
                 f"builtin {name:>18s} B={B:3d}  uncached {ms['uncached']:7.1f} ms  cached {ms['cached']:7.1f} ms"
                 f"  x{ms['uncached'] / ms['cached']:.2f}   features {ms['features']:6.1f} ms"
-                f"   o0 {ms['o0_not_shared']:7.1f} -> {ms['o0_shared']:7.1f} ms",
+                f"   o0 {ms['o0_not_shared']:7.1f} -> {ms['o0_shared']:7.1f} ms{before}",
+                flush=True,
+            )
+        if lfp.net.out_ids is not None and set(tokens_of(lfp, rows.target)) <= set(lfp.config.output_ids):
+            entry["train_step"] = time_train_step(lfp, rows, cfg.repeats)
+            t = entry["train_step"]
+            print(
+                f"builtin {name:>18s} training step (B=32, forward + backward): trained tokens"
+                f" {t['trained_vocab_ms']:7.1f} ms, whole vocabulary {t['whole_vocab_ms']:7.1f} ms, x{t['speedup']:.2f}",
                 flush=True,
             )
         eq = entry["equality"]

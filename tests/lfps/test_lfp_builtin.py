@@ -135,7 +135,7 @@ def test_copy_mechanism_names_an_object_it_never_said_in_training():
     tasks = [f"put the {colours[i % 6]} cube in the basket" for i in range(n)]
     targets = [f"grasp the {colours[i % 6]} cube" for i in range(n)]
     ds = LanguageDataset(img, img, tasks, targets)
-    lfp = BuiltinLFP(dataclasses.replace(SMALL, copy=True))
+    lfp = BuiltinLFP(dataclasses.replace(SMALL, copy=True, output_vocabulary="full"))
     lfp.train(ds, TrainConfig(learning_rate=3e-3, batch_size=8, epochs=20), progress=False)
     obs = ds.observations([0])
     assert lfp.generate(obs, ["put the pink cube in the basket"]) == ["grasp the pink cube"]
@@ -176,10 +176,12 @@ def assert_same_or_near_tie(lfp: BuiltinLFP, obs: dict, tasks: list[str]) -> int
     return same
 
 
-@pytest.mark.parametrize("copy", [False, True])
-def test_cached_decoding_equals_the_uncached_decoder_on_long_lines(copy):
+@pytest.mark.parametrize(("copy", "vocabulary"), [(False, "full"), (True, "full"), (False, "trained")])
+def test_cached_decoding_equals_the_uncached_decoder_on_long_lines(copy, vocabulary):
     # untrained: every line runs to the token cap, the case the cache speeds up most
-    lfp = BuiltinLFP(dataclasses.replace(SMALL, copy=copy, seed=3))
+    lfp = BuiltinLFP(dataclasses.replace(SMALL, copy=copy, seed=3, output_vocabulary=vocabulary))
+    if vocabulary == "trained":  # as π^Base gets D_nar's targets
+        lfp.extend_output_vocabulary([*list(cue_dataset(50).target), "pick up the cube", "open the drawer"])
     obs, tasks = many_rows(120 if copy else 240)
     same = assert_same_or_near_tie(lfp, obs, tasks)
     assert same >= 0.99 * len(tasks)

@@ -18,6 +18,8 @@ from vlasteer.language_policy import load
 from vlasteer.lfps import TRAIN_STATE
 from vlasteer.lfps import train_lfp
 from vlasteer.lfps.builtin import BuiltinLFP
+from vlasteer.lfps.wordpiece import WordPiece
+from vlasteer.lfps.wordpiece import minilm_tokenizer_file
 
 DEBUG = ["--sft.train.max-steps", "2", "--sft.train.checkpoint-every", "1", "--sft.onpolicy-rounds", "0"]
 """Two optimiser steps with a checkpoint after each, no on-policy rounds: the train-and-resume smoke size."""
@@ -50,6 +52,15 @@ def test_the_stage_trains_from_the_runs_config_records_itself_and_a_rerun_trains
     assert sorted(p.name for p in (out / TRAIN_STATE).glob("step_*")) == ["step_0000001", "step_0000002"]
     assert isinstance(load(out), BuiltinLFP)
     assert (run / "checkpoints" / "base" / "lfp.json").is_file()  # π^Base, saved by the stage
+    # both score the tokens of D_nar's targets: π^SFT was trained on them, π^Base is given them
+    tok = WordPiece(minilm_tokenizer_file())
+    said = {
+        i
+        for row in tok.encode(["put the bowl on the microwave", "close the microwave door"], 32)
+        for i in row
+    }
+    for name in ("base", "sft"):
+        assert set(load(run / "checkpoints" / name).config.output_ids) == said | {tok.eos_id}
     stage = json.loads((run / "stages.json").read_text())["sft"]
     assert stage["steps"] == 2
     assert [r["round"] for r in stage["rounds"]] == [0]

@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import shutil
+from collections.abc import Sequence
 from pathlib import Path
 
 from vlasteer.config import write_json
@@ -30,14 +31,27 @@ SUMMARY = "train_summary.json"
 
 
 def new_policy(
-    backend: str, *, model: str = "Qwen/Qwen3-VL-4B-Instruct", device: str = "auto", seed: int = 0
+    backend: str,
+    *,
+    model: str = "Qwen/Qwen3-VL-4B-Instruct",
+    device: str = "auto",
+    seed: int = 0,
+    vocabulary: Sequence[str] = (),
 ) -> LanguagePolicy:
-    """A freshly initialised LFP of ``backend``."""
+    """A freshly initialised LFP of ``backend``.
+
+    ``vocabulary``: texts whose words the untrained policy can say. The built-in LFP's output layer
+    scores only tokens it was trained on or given here (``lfps/builtin.py``); Qwen3-VL's is its
+    tokenizer's, so it ignores them.
+    """
     if backend == "builtin":
         from vlasteer.lfps.builtin import BuiltinLFP
         from vlasteer.lfps.builtin import BuiltinLFPConfig
 
-        return BuiltinLFP(BuiltinLFPConfig(device=device, seed=seed))
+        lfp = BuiltinLFP(BuiltinLFPConfig(device=device, seed=seed))
+        if vocabulary:
+            lfp.extend_output_vocabulary(vocabulary)
+        return lfp
     if backend == "qwen3vl":
         from vlasteer.lfps.qwen3vl import Qwen3VLLFP
         from vlasteer.lfps.qwen3vl import Qwen3VLLFPConfig

@@ -59,17 +59,43 @@ def greedy(
     kv_cache: bool = True,
     margins: bool = False,
 ) -> Decoded:
-    """Greedy decoding from ``bos_id``: at least one token, at most ``max_tokens``; ``banned`` (V,) bool is never emitted."""
+    """Greedy decoding from ``bos_id``: at least one token, at most ``max_tokens``; ``banned`` (V,) bool is never emitted.
+
+    The argmax runs over the net's output positions (``BuiltinNet.output_tokens``, ascending token
+    ids), so ties go to the lowest token id either way.
+    """
+    out = _Output.of(net, banned, eos_id)
     if kv_cache:
-        return _cached(net, prompt, bos_id, eos_id, banned, max_tokens, margins)
-    return _full_prefix(net, prompt, bos_id, eos_id, banned, max_tokens, margins)
+        return _cached(net, prompt, bos_id, out, max_tokens, margins)
+    return _full_prefix(net, prompt, bos_id, out, max_tokens, margins)
 
 
-def _pick(scores: torch.Tensor, banned: torch.Tensor, eos_id: int, first: bool, margins: bool):
+@dataclass(frozen=True)
+class _Output:
+    """The output layer as decoding sees it: position -> token id, which positions are masked, where the end is."""
+
+    tokens: torch.Tensor
+    """(V_out,) token id of each output position."""
+    banned: torch.Tensor
+    """(V_out,) bool: never emitted."""
+    eos: int
+    """The end token's output position."""
+    eos_id: int
+
+    @staticmethod
+    def of(net: BuiltinNet, banned: torch.Tensor, eos_id: int) -> _Output:
+        tokens = net.output_tokens()
+        where = (tokens == eos_id).nonzero()
+        if len(where) != 1:
+            raise AssertionError("the end token must be an output position")
+        return _Output(tokens, banned[tokens], int(where[0, 0]), eos_id)
+
+
+def _pick(scores: torch.Tensor, banned: torch.Tensor, eos: int, first: bool, margins: bool):
     """The argmax token of each row (and its lead over the runner-up) after masking what may not be said."""
     scores = scores.masked_fill(banned, float("-inf"))
     if first:  # an empty line is never a useful prompt for the VLA
-        scores[:, eos_id] = float("-inf")
+        scores[:, eos] = float("-inf")
     nxt = scores.argmax(-1)
     if not margins:
         return nxt, None
@@ -77,15 +103,17 @@ def _pick(scores: torch.Tensor, banned: torch.Tensor, eos_id: int, first: bool, 
     return nxt, (top[:, 0] - top[:, 1]).tolist()
 
 
-def _full_prefix(net, prompt, bos_id, eos_id, banned, max_tokens, margins) -> Decoded:
+def _full_prefix(net, prompt, bos_id, out: _Output, max_tokens, margins) -> Decoded:
     B = prompt.memory.shape[0]
     device = prompt.memory.device
+    eos_id = out.eos_id
     ids = torch.full((B, 1), bos_id, dtype=torch.long, device=device)
     finished = torch.zeros(B, dtype=torch.bool, device=device)
     lead: list[list[float]] = [[] for _ in range(B)]
     for t in range(max_tokens):
         h = net.decode(prompt, ids)[:, -1:]
-        nxt, gap = _pick(net.log_probs(h, prompt)[:, 0], banned, eos_id, t == 0, margins)
+        nxt, gap = _pick(net.log_probs(h, prompt)[:, 0], out.banned, out.eos, t == 0, margins)
+        nxt = out.tokens[nxt]
         if gap is not None:
             for r in range(B):
                 if not finished[r]:
@@ -115,7 +143,7 @@ def _attend(
     return (scores.softmax(-1) @ v).view(b, 1, H * dh)
 
 
-def _cached(net, prompt, bos_id, eos_id, banned, max_tokens, margins) -> Decoded:
+def _cached(net, prompt, bos_id, out: _Output, max_tokens, margins) -> Decoded:
     layers = list(net.decoder.layers)
     if net.decoder.norm is not None or not all(layer.norm_first for layer in layers):
         raise AssertionError("the cached step is written for pre-norm layers with no final decoder norm")
@@ -133,11 +161,13 @@ def _cached(net, prompt, bos_id, eos_id, banned, max_tokens, margins) -> Decoded
     skip = skip.masked_fill(prompt.pad[:, None, None, :], float("-inf"))  # padding is never read
     cache_k = [prompt.memory.new_empty(B, H, max_tokens, dh) for _ in layers]
     cache_v = [prompt.memory.new_empty(B, H, max_tokens, dh) for _ in layers]
+    eos_id = out.eos_id
+    weight = net.output_weight()  # once per call: a gather of the output rows when out_ids is set
     # the ban as a bias of the output layer: adding 0 leaves a logit exactly as it was
-    ban = torch.zeros(banned.shape[0], dtype=net.embed.weight.dtype, device=device)
-    ban = ban.masked_fill(banned, float("-inf"))
+    ban = torch.zeros(out.banned.shape[0], dtype=net.embed.weight.dtype, device=device)
+    ban = ban.masked_fill(out.banned, float("-inf"))
     first_ban = ban.clone()
-    first_ban[eos_id] = float("-inf")  # an empty line is never a useful prompt for the VLA
+    first_ban[out.eos] = float("-inf")  # an empty line is never a useful prompt for the VLA
     rows = list(range(B))  # the original row of each row still decoding
     tokens: list[list[int]] = [[] for _ in range(B)]
     lead: list[list[float]] = [[] for _ in range(B)]
@@ -166,8 +196,9 @@ def _cached(net, prompt, bos_id, eos_id, banned, max_tokens, margins) -> Decoded
         if net.copy:
             scores = net.log_probs(h[:, None], prompt)[:, 0] + bias
         else:  # argmax of the logits is argmax of the log-softmax: skip the normalisation
-            scores = F.linear(h, net.embed.weight, bias).float()
+            scores = F.linear(h, weight, bias).float()
         best, nxt = scores.max(-1)  # ties go to the first index, as argmax's do
+        nxt = out.tokens[nxt]
         said = nxt.tolist()
         if margins:
             gap = (best - scores.topk(2, dim=-1).values[:, 1]).tolist()

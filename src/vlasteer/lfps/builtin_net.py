@@ -83,6 +83,9 @@ class BuiltinNet(nn.Module):
         self.decoder = nn.TransformerDecoder(dec_layer, cfg.decoder_layers)
         self.dec_norm = nn.LayerNorm(d)
         self.copy = cfg.copy
+        self.out_ids: torch.Tensor | None = None
+        """The token ids the output layer scores (ascending), or None for the whole vocabulary. Set by
+        the LFP from its config; not a parameter, so the state dict is the same either way."""
         if cfg.copy:
             self.copy_query = nn.Linear(d, d)
             self.copy_key = nn.Linear(d, d)
@@ -117,11 +120,26 @@ class BuiltinNet(nn.Module):
         )
         return self.dec_norm(h)
 
+    def output_weight(self) -> torch.Tensor:
+        """(V_out, d) the tied output layer: the embedding rows of ``out_ids``, or the whole table."""
+        return self.embed.weight if self.out_ids is None else self.embed.weight[self.out_ids]
+
+    def output_tokens(self) -> torch.Tensor:
+        """(V_out,) the token id of each output position."""
+        if self.out_ids is not None:
+            return self.out_ids
+        return torch.arange(self.embed.num_embeddings, device=self.embed.weight.device)
+
     def log_probs(self, hidden: torch.Tensor, prompt: Prompt) -> torch.Tensor:
-        """(B, T, V) float32 log-probabilities of the next token after each decoder state (B, T, d)."""
-        logits = (hidden @ self.embed.weight.T).float()
+        """(B, T, V_out) float32 log-probabilities of the next token after each decoder state (B, T, d),
+        over the output positions (``output_tokens``: the whole vocabulary unless ``out_ids`` is set)."""
+        logits = (hidden @ self.output_weight().T).float()
         if not self.copy:
             return F.log_softmax(logits, -1)
+        if self.out_ids is not None:
+            raise AssertionError(
+                "the copy mechanism scatters into the whole vocabulary; out_ids must be None"
+            )
         # pointer-generator: attend over the task tokens, then mix "generate" with "copy that token"
         keys = self.copy_key(prompt.task_memory)
         scores = (self.copy_query(hidden) @ keys.transpose(1, 2)).float() / keys.shape[-1] ** 0.5

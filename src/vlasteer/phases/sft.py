@@ -31,13 +31,22 @@ from vlasteer.phases.rundir import stage_config
 
 
 def ensure_base(run: RunDir) -> Path:
-    """π^Base, the LFP backend before any fine-tuning (the paper's zero-shot baseline), saved once."""
+    """π^Base, the LFP backend before any fine-tuning (the paper's zero-shot baseline), saved once.
+
+    The built-in LFP's output layer scores only the tokens it is trained to say; π^Base is never
+    trained, so it gets the tokens of D_nar's targets, what π^SFT starts from (``lfps/builtin.py``).
+    """
+    from vlasteer.language_policy import load_run_dataset
     from vlasteer.lfps import new_policy
 
     c = run.config
     base = run.checkpoint("base")
     if not (base / "lfp.json").is_file():
-        new_policy(c.sft.backend, model=c.sft.model, device=c.device, seed=c.sft.train.seed).save(base)
+        require(run.dataset("nar"), "narrate")
+        targets = list(load_run_dataset(run.root, "nar").target)
+        new_policy(
+            c.sft.backend, model=c.sft.model, device=c.device, seed=c.sft.train.seed, vocabulary=targets
+        ).save(base)
     return base
 
 
