@@ -119,13 +119,26 @@ def _demo() -> PipelineConfig:
             distil="lcb",
         ),
         # the gate learns π^RFT's own improvement: with the search's Δ̂ of ℓ* it let π^RFT steer where it
-        # hurt (docs/lfp.md, "What the head should predict"); 48 + 48 rollouts per task, about 2 minutes
+        # hurt (docs/lfp.md, "What the head should predict"); 24 + 24 rollouts per (task, context)
         # ... and learns it in the training scene under the nominal instruction and two paraphrase families, so
         # it sees where steering helps (paraphrases the VLA fails) instead of one label per task: on the
         # development block its leave-one-context-out r went from -0.17 (7 contexts) to 0.78 (21), and
         # RFT - NR from +2.4 pp [-2.1, +6.9] to +5.1 [+0.9, +9.2] (docs/lfp.md, "Head labels in more contexts")
+        # ... and, since 2026-12-18, in the VLA's own scene too (nominal), at half the rollouts for the same cost:
+        # with labels from the LFP's scene only, the head scored harmful calibration rows in the nominal-camera
+        # conditions high, q̂ came out at 1.07 and CP never steered (CP - VLA +0.0); with these 42 labels, on the
+        # same π^RFT and calibration rows, q̂ = 0.27 and CP - VLA = +6.5 pp [+3.1, +10.0] (development block,
+        # docs/lfp.md, "Head labels in the VLA's scene too")
         head_labels=HeadLabelConfig(
-            source="rft", rollouts=48, contexts=("viewpoint/sood1", "viewpoint/sood2")
+            source="rft",
+            rollouts=24,
+            contexts=(
+                "viewpoint/sood1",
+                "viewpoint/sood2",
+                "nominal/nominal",
+                "nominal/sood1",
+                "nominal/sood2",
+            ),
         ),
         calibrate=CalibrateConfig(perturbations=("sood1", "sood2"), rollouts=5),
         evaluate=EvaluateConfig(
