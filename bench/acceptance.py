@@ -9,6 +9,11 @@ beats the second". Nothing is rolled out: the numbers are the run's own episodes
 - CP − VLA per condition (the claim: in no condition is it contradicted);
 - RFT − VLA-SFT pooled over the conditions other than the LFP's training scene (the OOD claim);
 - RFT − VLA per Compose task (E2).
+
+``--baseline OTHER_RUN`` adds, per method, this run − OTHER_RUN on the E1 seeds both ran (two runs of one
+preset and seed block share their E1 seeds, so a method is paired with itself across the runs):
+
+    .venv/bin/python bench/acceptance.py --run dev-vocab --baseline dev-h1
 """
 
 from __future__ import annotations
@@ -58,6 +63,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--run", required=True, type=Path, help="a run whose evaluate stage finished")
     ap.add_argument("--json", default="", help="write the rows here")
+    ap.add_argument("--baseline", type=Path, help="also each method: this run - BASELINE on shared E1 seeds")
     args = ap.parse_args()
     scene = load_snapshot(args.run / "config.json").exp.condition
     e1 = outcomes(args.run, "E1")
@@ -71,8 +77,15 @@ def main() -> int:
     e2 = outcomes(args.run, "E2")
     for task in sorted({k[2] for k in e2["vla"]}):
         rows.append(compare(e2, "rft", "vla", f"Compose {task}", lambda k, t=task: k[2] == t))
+    if args.baseline is not None:
+        old = outcomes(args.baseline, "E1")
+        for arm in sorted(set(e1) & set(old)):
+            both = {"run": e1[arm], "baseline": old[arm]}
+            rows.append(compare(both, "run", "baseline", f"{arm} across runs"))
     if args.json:
-        write_json(args.json, {"run": str(args.run), "rows": rows})
+        write_json(
+            args.json, {"run": str(args.run), "baseline": args.baseline and str(args.baseline), "rows": rows}
+        )
     return 0
 
 
