@@ -290,3 +290,18 @@ def test_a_ray_cluster_that_refuses_the_driver_names_the_token_step(monkeypatch)
     assert message in text
     assert "ray get-auth-token --generate" in text
     assert "every" in text
+
+
+def test_a_rerun_of_finished_jobs_reads_the_store_once_and_returns_each_jobs_own_episodes(
+    tmp_path, reference, monkeypatch
+):
+    """Resuming a stage whose jobs are all stored (or a gated pass whose refused episodes were prefilled)
+    reads the episodes back in one pass over the store's parts, not one pass per job."""
+    store = EpisodeStore(tmp_path / "s", flush_every=2)  # many small parts, as a long run writes
+    run_jobs(InProcessExecutor(), jobs(), store=store, shard_size=3, progress=False)
+    reads = []
+    real = EpisodeStore.episodes
+    monkeypatch.setattr(EpisodeStore, "episodes", lambda self, job=None: reads.append(job) or real(self, job))
+    got = run_jobs(InProcessExecutor(), jobs(), store=store, progress=False)
+    assert outcome(got) == reference
+    assert reads == [None]

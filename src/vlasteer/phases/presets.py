@@ -147,7 +147,12 @@ def _demo() -> PipelineConfig:
             perturbations=("nominal", "sood3"),
             # 6 x 8 combinations = 336 paired episodes per method on the training tasks (the power target)
             rollouts=6,
-            compose_rollouts=12,
+            # Compose: 96 paired seeds per task for π^RFT and CP against the VLA (π^SFT's column left out,
+            # as in the quick preset: no claim uses it); at 12 the one task besides cube_sort_reverse where
+            # language has room (mug_plate_reverse) read -8.3 pp [-33.3, +16.7], at 48 +18.8 [+2.6, +34.9]
+            # on the development block (docs/lfp.md, "Compose: more seeds, one more task")
+            compose_rollouts=96,
+            compose_methods=("vla", "rft", "cp"),
             # E3, E5, E6 sized to add about 3 minutes (docs/pipeline.md)
             ablation=AblationConfig(enabled=True, tasks=("cube_sort", "marker_block"), rollouts=4),
             scaling=ScalingConfig(sizes=(3, 10), rollouts=2),

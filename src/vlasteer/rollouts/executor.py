@@ -504,10 +504,10 @@ def run_jobs(
         if bar is not None:
             bar.close()
     if store is not None and any(r is None for rs in out for r in rs):
+        pending = {job.name for job, rs in zip(jobs, out, strict=True) if any(r is None for r in rs)}
+        stored = store.results_by_key(pending)
         for j, job in enumerate(jobs):
-            if any(r is None for r in out[j]):
-                stored = {episode_key(job.name, r.spec): r for r in store.results(job.name)}
-                for i, s in enumerate(job.specs):
-                    if out[j][i] is None:
-                        out[j][i] = stored[episode_key(job.name, s)]
+            for i, s in enumerate(job.specs):
+                if out[j][i] is None:
+                    out[j][i] = stored[episode_key(job.name, s)]
     return out  # type: ignore[return-value]

@@ -24,6 +24,7 @@ import json
 import os
 import time
 import uuid
+from collections.abc import Collection
 from collections.abc import Iterable
 from collections.abc import Sequence
 from pathlib import Path
@@ -285,6 +286,13 @@ class EpisodeStore:
     def results(self, job: str | None = None) -> list[EpisodeResult]:
         """Completed episodes rebuilt as ``EpisodeResult``s (without frames and steps; load those by key)."""
         return [row_to_result(row) for row in self.episodes(job).to_dict("records")]
+
+    def results_by_key(self, jobs: Collection[str]) -> dict[str, EpisodeResult]:
+        """Episode key -> completed episode, for every stored episode of ``jobs``, in one read of the store
+        (``results`` per job reads every part each time: seconds per job on a demo's store)."""
+        df = self.episodes()
+        df = df[df["job"].isin(set(jobs))]
+        return {row["key"]: row_to_result(row) for row in df.to_dict("records")}
 
 
 def row_to_result(row: dict[str, Any]) -> EpisodeResult:

@@ -89,16 +89,27 @@ def test_the_prompt_matters_same_scene_different_goal():
     assert not wd.success()[0]
 
 
-def test_subtask_oracle_walks_through_the_decomposition_in_order():
+@pytest.mark.parametrize("task", ["cube_mug", "mug_plate_reverse"])
+def test_subtask_oracle_walks_through_the_decomposition_in_order(task):
     env = TabletopEnv(1)
-    env.reset([EpisodeSpec(task="cube_mug", seed=0)])
+    env.reset([EpisodeSpec(task=task, seed=0)])
     expert = ScriptedExpert(noise=0.0)
     seen = [env.current_subtask()[0]]
     while not env.done[0]:
         env.step(expert.act(env))
         if env.current_subtask()[0] != seen[-1]:
             seen.append(env.current_subtask()[0])
-    assert seen == list(get_task("cube_mug").subtasks)
+    assert seen == list(get_task(task).subtasks)
+
+
+def test_a_reversed_compose_task_is_its_training_task_in_the_unseen_order():
+    for compose, trained in (("cube_sort_reverse", "cube_sort"), ("mug_plate_reverse", "mug_plate")):
+        c, t = get_task(compose), get_task(trained)
+        assert c.split == "compose"
+        assert c.scene == t.scene
+        assert set(c.goals) == set(t.goals)
+        assert c.goals != t.goals
+        assert c.subtasks[:2] == t.subtasks[2:]
 
 
 def test_initial_states_vary_with_the_seed():

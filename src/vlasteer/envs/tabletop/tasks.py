@@ -332,6 +332,15 @@ _TASKS = [
         split="compose",
         description="the other bowl into the drawer",
     ),
+    _t(
+        "mug_plate_reverse",
+        "mug_plate",
+        "put the brown chips to the right of the plate and the white mug on the plate",
+        [(R, "brown chips", "plate"), (P, "white mug", "plate")],
+        300,
+        split="compose",
+        description="the MugPlate subtasks in the unseen order (added 2026-12-18: docs/tabletop.md)",
+    ),
 ]
 
 
