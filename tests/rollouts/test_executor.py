@@ -3,6 +3,11 @@
 from __future__ import annotations
 
 import functools
+import os
+import signal
+import subprocess
+import sys
+import time
 
 import pytest
 
@@ -305,3 +310,46 @@ def test_a_rerun_of_finished_jobs_reads_the_store_once_and_returns_each_jobs_own
     got = run_jobs(InProcessExecutor(), jobs(), store=store, progress=False)
     assert outcome(got) == reference
     assert reads == [None]
+
+
+_PARENT = """
+import os, sys, time
+from vlasteer.rollouts.executor import ProcessPoolExecutor
+ex = ProcessPoolExecutor(max_workers=1)
+pool = ex._get_pool()
+print(pool.submit(os.getpid).result(), flush=True)
+pool.submit(time.sleep, 120)
+time.sleep(120)
+"""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            return "\\nState:\\tZ" not in f.read()  # a zombie has exited; only its reaping is left
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the parent-death signal is Linux's")
+def test_workers_exit_when_their_parent_is_killed(tmp_path):
+    """``timeout`` or ``kill`` stops only the stage command's own process: its workers must not roll on."""
+    parent = subprocess.Popen(
+        [sys.executable, "-c", _PARENT], stdout=subprocess.PIPE, text=True, start_new_session=True
+    )
+    worker = None
+    try:
+        worker = int(parent.stdout.readline())
+        assert _alive(worker)
+        parent.kill()
+        parent.wait(timeout=10)
+        deadline = time.monotonic() + 15
+        while _alive(worker) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not _alive(worker), "the worker outlived its killed parent"
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+        if worker is not None and _alive(worker):
+            os.kill(worker, signal.SIGKILL)

@@ -241,6 +241,29 @@ def _worker_init() -> None:
     os.environ.setdefault("MKL_NUM_THREADS", "1")
     if "torch" in sys.modules:
         sys.modules["torch"].set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
+    if sys.platform.startswith("linux"):
+        _die_with_parent()
+
+
+def _die_with_parent() -> None:
+    """Linux: have the kernel send this worker SIGTERM when the process that started it dies.
+
+    Without it, a stage command stopped by ``kill`` or ``timeout`` (SIGTERM or SIGKILL to that process
+    alone) leaves its workers rolling out their unit to the end, on cores the next command needs. Ctrl-C
+    reaches the whole process group and needs no help. The parent is the thread that submitted the first
+    job (``run_jobs``, the main thread).
+    """
+    import ctypes
+    import os
+    import signal
+
+    pr_set_pdeathsig = 1
+    parent = os.getppid()
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.prctl(pr_set_pdeathsig, int(signal.SIGTERM), 0, 0, 0) != 0:
+        return  # not permitted here (a seccomp sandbox): workers then outlive a killed parent, as before
+    if os.getppid() != parent:  # the parent died before the request took effect
+        os._exit(1)
 
 
 class RayExecutor:
