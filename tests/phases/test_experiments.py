@@ -109,6 +109,8 @@ def test_e2_pools_each_compose_task(run: RunDir) -> None:
     assert exp.tables[0].columns == ("task", "VLA", "RFT")
     assert rows["all"][2] == Cell.success_rate(3 * len(e.compose_tasks), 4 * len(e.compose_tasks))
     assert {r.arm for r in exp.series["episodes"]} == {"vla", "rft"}
+    # the report says how the tabletop's Compose tasks were chosen, where that goes beyond the paper
+    assert any("compose_headroom" in n for n in exp.notes)
 
 
 def test_e7_averages_only_successful_lengths(run: RunDir) -> None:

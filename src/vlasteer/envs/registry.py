@@ -105,6 +105,8 @@ class Benchmark:
     """The openpi observation adapter for this env's observations (``vla=openpi``)."""
     _instruction: Callable[[str, str], str]
     _env: Callable[..., VecEnv]
+    compose_note: str = ""
+    """How the Compose tasks were chosen where that goes beyond the paper (E2's report note), or empty."""
 
     def instruction(self, task: str, perturbation: str = "nominal") -> str:
         """The instruction of ``task`` under a semantic perturbation, with a "did you mean" for typos."""
@@ -146,6 +148,12 @@ def _tabletop() -> Benchmark:
         openpi_adapter="tabletop",
         _instruction=_tabletop_instruction,
         _env=tabletop_env,
+        compose_note=(
+            "Beyond the paper: mug_plate_reverse joined the Compose tasks on 2026-12-18, the one candidate where "
+            "oracle subtasks beat the instruction by >= 10 pp with the interval above 0 on the development "
+            "block (bench/compose_headroom.py); the rule looks at the VLA and the oracle only. "
+            "docs/tabletop.md, 'Choosing the Compose tasks'."
+        ),
     )
 
 

@@ -46,5 +46,8 @@ def experiment_e2(run: RunDir, res: Results, methods: Sequence[str]) -> Experime
             ],
             "episodes": episode_records(mine),
         },
-        notes=(f"{e.compose_rollouts} rollouts per (method, task); the LFP never saw these tasks.",),
+        notes=(
+            f"{e.compose_rollouts} rollouts per (method, task); the LFP never saw these tasks.",
+            *([run.benchmark.compose_note] if run.benchmark.compose_note else []),
+        ),
     )
