@@ -4,7 +4,8 @@ The built-in VLA on the built-in tabletop. The LFP is a stand-in that replays th
 subtask (the observation carries it, see ``OracleView``) after a sleep of ``--latencies`` ms, so the
 effect of LFP latency is visible and the language itself is the best a perfect LFP could say. The
 built-in LFP has no shipped checkpoint yet (``vlasteer sft`` trains one); ``--lfp DIR`` adds a sync and
-an async arm with a saved one (its real latency and language). ``--qwen-tiny`` adds a sync and an async
+two async arms with a saved one (its real latency and language): the async LFP in a worker thread
+(``lfp``) and in a process of its own (``lfp_process``, ``vlasteer.deploy.lfp_process``). ``--qwen-tiny`` adds a sync and an async
 arm with the Qwen3-VL LFP (``vlasteer.lfps.qwen3vl``) loaded from a tiny randomly initialised checkpoint
 (``vlasteer.testing.tiny_qwen.make_tiny_qwen3vl``): the real transformers generate and processor path, with
 language that means nothing, so those arms measure latency and rate, not steering quality.
@@ -83,12 +84,15 @@ def main(argv: list[str] | None = None) -> int:
     run_episodes(env, vla, TaskInstruction(), specs_for(99)[: env.num_envs], rng_seed=999, progress=False)
     arms = [("vla_only", None)] + [(m, lat) for lat in cfg.latencies for m in ("sync", "async")]
     real_lfp: dict = {}
+    scratch = contextlib.ExitStack()
     if cfg.lfp is not None:
+        from vlasteer.deploy.lfp_process import LFPProcess
         from vlasteer.language_policy import load
 
         real_lfp["lfp"] = load(cfg.lfp, device="cpu")
-        arms += [("sync", "lfp"), ("async", "lfp")]
-    scratch = contextlib.ExitStack()
+        # the async arm twice: the LFP in a worker thread of this process, and in a process of its own
+        real_lfp["lfp_process"] = scratch.enter_context(LFPProcess(cfg.lfp))
+        arms += [("sync", "lfp"), ("async", "lfp"), ("async", "lfp_process")]
     if cfg.qwen_tiny:
         qwen_dir = cfg.qwen_dir or scratch.enter_context(tempfile.TemporaryDirectory(prefix="tiny-qwen3vl-"))
         real_lfp["qwen_tiny"] = load_tiny_qwen_lfp(qwen_dir)
@@ -125,7 +129,12 @@ def main(argv: list[str] | None = None) -> int:
                 "experiment": "E6",
                 "machine": "shared 2-core CPU (other engineers running), 1 torch thread",
                 "lfp": "OracleReplayLFP: the simulator's oracle subtask after an injected sleep (built-in LFP has no shipped checkpoint)"
-                + (f"; arms with lfp_latency_ms='lfp' use the saved LFP {cfg.lfp}" if cfg.lfp else "")
+                + (
+                    f"; arms with lfp_latency_ms='lfp' use the saved LFP {cfg.lfp} in this process, "
+                    "'lfp_process' the same LFP in a process of its own"
+                    if cfg.lfp
+                    else ""
+                )
                 + (
                     "; arms with lfp_latency_ms='qwen_tiny' use Qwen3VLLFP (default Qwen3VLLFPConfig, cpu, fp32) "
                     "on make_tiny_qwen3vl's randomly initialised checkpoint: its success measures nothing "

@@ -36,7 +36,13 @@ from vlasteer.errors import ConfigError
 
 ARMS = ("vla_only", "sync", "async")
 
-REAL_LFP_LABELS = {"lfp": "real LFP", "qwen_tiny": "tiny Qwen3-VL", "rft": "run's π^RFT"}
+REAL_LFP_LABELS = {
+    "lfp": "real LFP",
+    "lfp_process": "real LFP, own process",
+    "qwen_tiny": "tiny Qwen3-VL",
+    "rft": "run's π^RFT",
+    "rft_process": "run's π^RFT, own process",
+}
 """``lfp_latency_ms`` values that name a real LFP instead of an injected stand-in latency."""
 
 

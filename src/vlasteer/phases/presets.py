@@ -84,7 +84,8 @@ def _quick() -> PipelineConfig:
     )
 
 
-def _cores() -> int:
+def usable_cores() -> int:
+    """The CPU cores this process may run on (the demo's executor and E6's async LFP depend on it)."""
     try:
         return len(os.sched_getaffinity(0))
     except AttributeError:  # not on Linux
@@ -98,7 +99,7 @@ def _demo() -> PipelineConfig:
         batch_size=64,
         # 2 process workers ran an evaluation-like mix 1.60x as fast as 1 (docs/results/executor_scaling.json);
         # results are the same on every executor (tests/rollouts/test_executor.py)
-        executor="process" if _cores() >= 2 else "inprocess",
+        executor="process" if usable_cores() >= 2 else "inprocess",
         exp=ExpConfig(rollouts=16),
         # two on-policy narration rounds: π^SFT's closed-loop label accuracy on CubeSort 0.47 -> 0.77 after one
         # (docs/lfp.md, "On-policy narration")
@@ -149,7 +150,7 @@ def _demo() -> PipelineConfig:
             rollouts=6,
             # Compose: 96 paired seeds per task for π^RFT and CP against the VLA (π^SFT's column left out,
             # as in the quick preset: no claim uses it); at 12 the one task besides cube_sort_reverse where
-            # language has room (mug_plate_reverse) read -8.3 pp [-33.3, +16.7], at 48 +18.8 [+2.6, +34.9]
+            # language has room (mug_plate_reverse) read -8.3 pp [-33.3, +16.7], at 96 +17.7 [+6.9, +28.6], held,
             # on the development block (docs/lfp.md, "Compose: more seeds, one more task")
             compose_rollouts=96,
             compose_methods=("vla", "rft", "cp"),

@@ -84,9 +84,13 @@ class LatencyConfig:
     """free (as fast as the CPU goes) and/or paced (each replan round takes at least h / CONTROL_HZ)."""
     max_steps: int | None = None
     """Cap every timed episode at this many control steps (None: the task's own limit)."""
+    async_lfp: str = "auto"
+    """Where the async arm's LFP runs: ``thread`` (a worker thread of this process), ``process`` (its own
+    process, ``deploy/lfp_process.py``) or ``auto`` (process on a machine with 2 or more cores)."""
 
     def __post_init__(self) -> None:
         _positive(self, "episodes")
+        check_name("evaluate.latency.async_lfp", self.async_lfp, ("auto", "thread", "process"))
         for r in self.regimes:
             check_name("evaluate.latency.regimes", r, ("free", "paced"))
         if self.enabled and not self.regimes:

@@ -19,10 +19,12 @@ E6_CONFIGS = {"vla_only": "VLA only", "sync": "steered sync", "async": "steered 
 def experiment_e6(run: RunDir) -> Experiment:
     """Latency per replan step and success: the VLA alone, and steered by the run's π^RFT (sync, async)."""
     from vlasteer.deploy.latency import measure
+    from vlasteer.deploy.lfp_process import LFPProcess
     from vlasteer.deploy.steering import SteerConfig
     from vlasteer.deploy.steering import make_gate
     from vlasteer.envs.tabletop import CONTROL_HZ
     from vlasteer.phases import factories
+    from vlasteer.phases.presets import usable_cores
     from vlasteer.rollouts.language_sources import TaskInstruction
     from vlasteer.rollouts.rollout import run_episodes
 
@@ -45,27 +47,39 @@ def experiment_e6(run: RunDir) -> Experiment:
     gate = make_gate(
         SteerConfig(variant="NR"), policy, factories.head(str(require(run.head_path, "fit-head")))
     )
-    # warm-up: the first torch calls are slow and would bias whichever arm ran first
-    warm = specs_for(99)[: env.num_envs]
-    run_episodes(env, vla, TaskInstruction(), warm, rng_seed=c.seed, max_steps=10, progress=False)
-    policy.generate(env.observe(), [s.task for s in warm])
-    period = vla.metadata.replan_steps / CONTROL_HZ
-    t0 = time.perf_counter()
-    rows = measure(
-        env,
-        vla,
-        [("vla_only", None), ("sync", "rft"), ("async", "rft")],
-        specs_for,
-        regimes=e.latency.regimes,
-        repeats=1,
-        period_s=period,
-        seed=c.seed,
-        lfp={"rft": policy},
-        gate=gate,
-        max_steps=e.latency.max_steps,
-        progress=c.progress,
-    )
-    seconds = time.perf_counter() - t0
+    # the async arm's LFP in a process of its own on 2+ cores, so its Python does not hold up the VLA loop's
+    where = e.latency.async_lfp
+    if where == "auto":
+        where = "process" if usable_cores() >= 2 else "thread"
+    lfps = {"rft": policy}
+    if where == "process":
+        lfps["rft_process"] = LFPProcess(run.checkpoint("rft"), c.device)
+    try:
+        # warm-up: the first torch calls are slow and would bias whichever arm ran first
+        warm = specs_for(99)[: env.num_envs]
+        run_episodes(env, vla, TaskInstruction(), warm, rng_seed=c.seed, max_steps=10, progress=False)
+        for lfp in lfps.values():
+            lfp.generate(env.observe(), [s.task for s in warm])
+        period = vla.metadata.replan_steps / CONTROL_HZ
+        t0 = time.perf_counter()
+        rows = measure(
+            env,
+            vla,
+            [("vla_only", None), ("sync", "rft"), ("async", "rft_process" if where == "process" else "rft")],
+            specs_for,
+            regimes=e.latency.regimes,
+            repeats=1,
+            period_s=period,
+            seed=c.seed,
+            lfp=lfps,
+            gate=gate,
+            max_steps=e.latency.max_steps,
+            progress=c.progress,
+        )
+        seconds = time.perf_counter() - t0
+    finally:
+        if "rft_process" in lfps:
+            lfps["rft_process"].close()
 
     def ms(value: float) -> float | None:
         return float(value) if math.isfinite(value) else None
@@ -147,7 +161,12 @@ def experiment_e6(run: RunDir) -> Experiment:
         "Steered configs run the run's π^RFT with its improvement head as an NR gate (ψ computed at o_0, every "
         "episode steers), so the LFP is on every replan step: sync waits for ℓ_t, async (vlasteer.deploy.steering.AsyncLFP) "
         "never waits (its generate time is 'off path'; staleness = replan steps between the observation an ℓ "
-        "was computed from and its use).",
+        "was computed from and its use). The async LFP ran "
+        + (
+            "in a process of its own (vlasteer.deploy.lfp_process; evaluate.latency.async_lfp)."
+            if where == "process"
+            else "in a worker thread of this process (evaluate.latency.async_lfp)."
+        ),
         "total ms = wall time per replan round, everything included (VLA, LFP on the path, environment, clock "
         "waits); replan Hz = rounds per second. paced: every round takes at least h / CONTROL_HZ, as on a robot.",
         f"Measured on this run's machine ({c.device} LFP, built-in VLA) in {seconds:.0f} s; timings are from one "
