@@ -86,7 +86,7 @@ class LatencyConfig:
     """Cap every timed episode at this many control steps (None: the task's own limit)."""
     async_lfp: str = "auto"
     """Where the async arm's LFP runs: ``thread`` (a worker thread of this process), ``process`` (its own
-    process, ``deploy/lfp_process.py``) or ``auto`` (process on a machine with 2 or more cores)."""
+    process, ``deploy/lfp_process.py``) or ``auto`` (process for a CPU LFP on a machine with 2 or more cores)."""
 
     def __post_init__(self) -> None:
         _positive(self, "episodes")

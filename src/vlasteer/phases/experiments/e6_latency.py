@@ -49,8 +49,9 @@ def experiment_e6(run: RunDir) -> Experiment:
     )
     # the async arm's LFP in a process of its own on 2+ cores, so its Python does not hold up the VLA loop's
     where = e.latency.async_lfp
-    if where == "auto":
-        where = "process" if usable_cores() >= 2 else "thread"
+    if where == "auto":  # a GPU LFP stays in this process: a second copy would double its memory
+        on_cpu = str(getattr(policy, "device", "cpu")).startswith("cpu")
+        where = "process" if usable_cores() >= 2 and on_cpu else "thread"
     lfps = {"rft": policy}
     if where == "process":
         lfps["rft_process"] = LFPProcess(run.checkpoint("rft"), c.device)
