@@ -68,8 +68,16 @@ class ImprovementHeadConfig:
     """Minibatch size (the paper does not state one; D_Δ is small)."""
     seed: int = 0
     """Seeds the validation split, the initial weights, dropout and batch order."""
+    ensemble: int = 1
+    """Beyond the paper: heads fitted with seeds seed, seed + 1, ... (``improvement_ensemble``); 1 is the paper's."""
+    ensemble_spread: float = 0.0
+    """With ``ensemble`` > 1, ψ = mean − ensemble_spread × sd of the heads' predictions (0: their mean)."""
 
     def __post_init__(self) -> None:
+        if self.ensemble < 1:
+            raise ConfigError(f"ensemble must be at least 1 head, got {self.ensemble}.")
+        if not (self.ensemble_spread >= 0.0 and math.isfinite(self.ensemble_spread)):
+            raise ConfigError(f"ensemble_spread must be a finite number >= 0, got {self.ensemble_spread}.")
         if self.hidden < 1:
             raise ConfigError(f"hidden must be a positive width, got {self.hidden}.")
         if not 0.0 <= self.dropout < 1.0:
@@ -346,13 +354,11 @@ class MLPImprovementHead:
         with torch.no_grad():
             return self._model(torch.from_numpy(self._scale(x))).double().numpy()
 
-    def save(self, path: str | Path) -> Path:
-        """Weights, scaler, config and fit result in one torch file (written atomically)."""
+    def payload(self) -> dict[str, Any]:
+        """Weights, scaler, config and fit result as one dict of tensors and plain values."""
         if self._model is None:
             raise VlasteerError("nothing to save: the improvement head is not trained yet.")
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        payload = {
+        return {
             "format": FORMAT,
             "config": asdict(self.config),
             "dim": self.dim,
@@ -361,24 +367,13 @@ class MLPImprovementHead:
             "std": torch.from_numpy(self._std),
             "result": None if self.result is None else self.result.to_dict(),
         }
-        tmp = path.with_suffix(path.suffix + ".tmp")
-        torch.save(payload, tmp)
-        tmp.replace(path)
-        return path
+
+    def save(self, path: str | Path) -> Path:
+        """``payload()`` in one torch file (written atomically)."""
+        return save_payload(self.payload(), path)
 
     @classmethod
-    def load(cls, path: str | Path) -> MLPImprovementHead:
-        path = Path(path)
-        if not path.is_file():
-            raise VlasteerError(f"no improvement head at {path}; run `vlasteer fit-head` first.")
-        try:
-            payload = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as err:  # a truncated or foreign file; the message says which
-            raise VlasteerError(f"{path} is not a readable improvement head ({err}); refit it.") from None
-        if not isinstance(payload, dict) or payload.get("format") != FORMAT:
-            raise VlasteerError(
-                f"{path} is not a vlasteer improvement head (expected format {FORMAT!r}); refit it."
-            )
+    def from_payload(cls, payload: dict[str, Any]) -> MLPImprovementHead:
         head = cls(ImprovementHeadConfig(**payload["config"]))
         c = head.config
         model = _MLP(int(payload["dim"]), c.hidden, c.dropout)
@@ -389,3 +384,34 @@ class MLPImprovementHead:
         head._std = payload["std"].numpy().astype(np.float32)
         head.result = None if payload["result"] is None else HeadFitResult(**payload["result"])
         return head
+
+    @classmethod
+    def load(cls, path: str | Path) -> MLPImprovementHead:
+        payload = read_payload(path, (FORMAT,))
+        return cls.from_payload(payload)
+
+
+def save_payload(payload: dict[str, Any], path: str | Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(payload, tmp)
+    tmp.replace(path)
+    return path
+
+
+def read_payload(path: str | Path, formats: tuple[str, ...]) -> dict[str, Any]:
+    """A saved head's dict, checked to be one of ``formats``; a clear error for a missing or foreign file."""
+    path = Path(path)
+    if not path.is_file():
+        raise VlasteerError(f"no improvement head at {path}; run `vlasteer fit-head` first.")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # a truncated or foreign file; the message says which
+        raise VlasteerError(f"{path} is not a readable improvement head ({err}); refit it.") from None
+    if not isinstance(payload, dict) or payload.get("format") not in formats:
+        raise VlasteerError(
+            f"{path} is not a vlasteer improvement head (expected format {' or '.join(map(repr, formats))}); "
+            "refit it."
+        )
+    return payload

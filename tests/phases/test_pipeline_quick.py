@@ -306,3 +306,69 @@ def test_refused_episodes_are_the_vlas_stored_once_and_give_the_e1_table_of_a_re
         gate = gates[(row.job, row.seed)]
         assert gate is not None  # the rerun's own gate refused the same episodes
         assert not gate
+
+
+def test_replaying_the_run_s_own_gates_gives_its_stored_cp_and_rft_episodes(quick_run: dict) -> None:
+    """bench/gate_stability.py replays other gates on E1 from the π^NR and VLA episodes of each seed; with
+    the run's own ψ and thresholds the replay is the stored π^CP and π^RFT, episode for episode."""
+    import dataclasses
+
+    import numpy as np
+
+    from vlasteer.calibration import Threshold
+    from vlasteer.calibration import load_threshold
+    from vlasteer.phases.gate_replay import e1_pairs
+    from vlasteer.phases.gate_replay import replay
+    from vlasteer.phases.rundir import RunDir
+    from vlasteer.phases.snapshot import load_snapshot
+
+    root: Path = quick_run["run"]
+    run = RunDir(dataclasses.replace(load_snapshot(root / "config.json"), run=root))
+    pairs = e1_pairs(run)
+    tasks = [s.task for s in pairs.specs]
+    eps = run.store.episodes().set_index(["job", "seed"])
+    decisions = []
+    for method, threshold in (("cp", load_threshold(run.threshold_path)), ("rft", Threshold.fixed(0.0))):
+        steer = threshold.steer(pairs.psi, tasks)
+        decisions.extend(steer)
+        jobs = [f"eval/{method}/{s.condition}/{s.perturbation}/{s.task}" for s in pairs.specs]
+        stored = eps.loc[list(zip(jobs, [s.seed for s in pairs.specs], strict=True))]
+        assert list(stored["gate"].astype(bool)) == list(steer), method
+        assert np.array_equal(replay(pairs, steer), stored["success"].to_numpy(dtype=float)), method
+    assert any(decisions), "the gates refused every episode: the test would prove little"
+    assert not all(decisions), "the gates steered every episode: the test would prove little"
+
+
+def test_gate_stability_bench_reports_the_run_s_own_gate_and_refuses_a_sealed_run(
+    quick_run: dict, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
+) -> None:
+    import importlib.util
+    import sys
+
+    bench = Path(__file__).resolve().parents[2] / "bench" / "gate_stability.py"
+    spec = importlib.util.spec_from_file_location("gate_stability", bench)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+
+    root: Path = quick_run["run"]
+    out = tmp_path / "gs.json"
+    argv = ["gate_stability.py", "--run", str(root), "--seeds", "2", "--draws", "3", "--ensemble", "2"]
+    argv += ["--ensemble-draws", "1", "--json", str(out)]
+    monkeypatch.setattr(sys, "argv", argv)
+    assert module.main() == 0
+    result = json.loads(out.read_text())
+    threshold = json.loads((root / "threshold.json").read_text())
+    assert result["shipped"]["q_hat"] == pytest.approx(float(threshold["q_hat"]))
+    assert len(result["single_head"]["outcomes"]) == 2
+    assert result["dcal_draw"]["summary"]["n"] == 3
+    assert result["ensemble"]["members"] == 2
+    assert len(result["ensemble"]["outcomes"]) == 1
+
+    sealed = tmp_path / "sealed"
+    sealed.mkdir()
+    config = json.loads((root / "config.json").read_text())
+    (sealed / "config.json").write_text(json.dumps({**config, "seed_block": "sealed", "run": str(sealed)}))
+    monkeypatch.setattr(sys, "argv", ["gate_stability.py", "--run", str(sealed)])
+    with pytest.raises(SystemExit):
+        module.main()
+    assert "sealed run" in capsys.readouterr().err

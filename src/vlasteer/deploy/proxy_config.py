@@ -153,9 +153,9 @@ def load_steering(config: ProxyConfig) -> tuple[Any, Gate]:
     lfp = load(lfp_path)
     head = None
     if head_path is not None:
-        from vlasteer.improvement_head import MLPImprovementHead
+        from vlasteer.improvement_ensemble import load_head
 
-        head = MLPImprovementHead.load(head_path)
+        head = load_head(head_path)
     return lfp, make_gate(config.steer_config(), lfp, head)
 
 

@@ -67,10 +67,10 @@ def lfp(path: str, device: str = "cpu"):
 
 
 def head(path: str):
-    from vlasteer.improvement_head import MLPImprovementHead
+    from vlasteer.improvement_ensemble import load_head
 
     p = Path(path)
-    return _cached(("head", str(p), _stamp(p)), lambda: MLPImprovementHead.load(p))
+    return _cached(("head", str(p), _stamp(p)), lambda: load_head(p))
 
 
 def closed_loop(lfp_path: str, device: str = "cpu"):

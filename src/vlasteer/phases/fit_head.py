@@ -106,7 +106,14 @@ def rft_label_rows(per_combo: Sequence[dict], context: dict[tuple[str, str, str]
 def context_validation(
     feats: np.ndarray, delta: np.ndarray, rows: Sequence[dict], config: ImprovementHeadConfig
 ) -> dict:
-    """fit.json's ``leave_one_context_out`` entry: the held-out correlation, or why there is none."""
+    """fit.json's ``leave_one_context_out`` entry: the held-out correlation, or why there is none.
+
+    An ensemble (``head.ensemble`` > 1) is validated by its first head alone: every member would cost
+    K × (number of contexts) fits (about 3 s each on the demo's 1,008 rows), more than the rest of the stage's
+    head fitting. The entry says so (``head``).
+    """
+    from dataclasses import replace
+
     from vlasteer.improvement_head import leave_one_context_out
 
     contexts = [f"{r['task']}|{r['context']}" for r in rows]
@@ -115,11 +122,15 @@ def context_validation(
         # one context leaves nothing to hold out; with two, each fold trains on a single context (one
         # Δ̂, nothing to rank) and the correlation is ±1 by construction
         return {"n_contexts": n, "note": f"{n} (task, context) only: a held-out correlation needs at least 3"}
-    return leave_one_context_out(feats, delta, contexts, config).to_dict()
+    single = replace(config, ensemble=1, ensemble_spread=0.0)
+    out = leave_one_context_out(feats, delta, contexts, single).to_dict()
+    if config.ensemble > 1:
+        out["head"] = f"the ensemble's first head (seed {config.seed}) of {config.ensemble}"
+    return out
 
 
 def run_fit_head(run: RunDir) -> dict:
-    from vlasteer.improvement_head import MLPImprovementHead
+    from vlasteer.improvement_ensemble import new_head
 
     t0 = time.perf_counter()
     rows = json.loads(require(run.path("datasets", "D_delta.json"), "search").read_text())["rows"]
@@ -144,7 +155,7 @@ def run_fit_head(run: RunDir) -> dict:
         raise VlasteerError(f"D_Δ has {len(rows)} rows; the head needs at least 2 (run a larger search)")
     feats = rft_features(run, specs_of(rows))
     delta = np.array([r["delta_hat"] for r in rows], dtype=np.float32)
-    model = MLPImprovementHead(run.config.head)
+    model = new_head(run.config.head)
     result = model.fit(feats, delta)
     model.save(run.head_path)
     loco = context_validation(feats, delta, rows, run.config.head)
@@ -154,6 +165,8 @@ def run_fit_head(run: RunDir) -> dict:
         "contexts": len({(r["task"], r["context"]) for r in rows}),
         "feature_dim": int(feats.shape[1]),
         **result.to_dict(),
+        "ensemble": run.config.head.ensemble,
+        "ensemble_spread": run.config.head.ensemble_spread,
         "delta_hat_mean": float(delta.mean()),
         "delta_hat_std": float(delta.std()),
         "leave_one_context_out": loco,

@@ -61,7 +61,8 @@ def _quick() -> PipelineConfig:
             max_rounds=2,
             train=replace(train_preset("builtin", "rft"), max_steps=10, checkpoint_every=10),
         ),
-        head=ImprovementHeadConfig(max_epochs=50),
+        # an ensemble as in the demo, at CI size: the quick run covers its fit, save, load and gate
+        head=ImprovementHeadConfig(max_epochs=50, ensemble=2, ensemble_spread=2.0),
         # α = 0.25 needs only ⌈1/α⌉ − 1 = 3 harmful calibration examples, so even CI's tiny D_cal can steer
         calibrate=CalibrateConfig(
             conditions=("distractors",), perturbations=("sood1", "sood2"), rollouts=4, alpha=0.25
@@ -141,6 +142,12 @@ def _demo() -> PipelineConfig:
                 "nominal/sood2",
             ),
         ),
+        # beyond the paper: five heads, ψ = mean - 2 sd (improvement_ensemble). On a development replicate the
+        # single head's seed alone decided the verdicts: over 30 seeds CP - VLA was held 13 times and CP - RFT
+        # contradicted 18 times (median CP - VLA +1.8 pp); six 5-head ensembles: held 6 of 6, contradicted 1,
+        # median +4.0. On the other replicate both were held every time (+6.5 / +6.8): docs/lfp.md, "How
+        # stable is the gate?", bench/gate_stability.py
+        head=ImprovementHeadConfig(ensemble=5, ensemble_spread=2.0),
         calibrate=CalibrateConfig(perturbations=("sood1", "sood2"), rollouts=5),
         evaluate=EvaluateConfig(
             methods=("vla", "vla_sft", "base", "sft", "rft", "cp", "nr"),

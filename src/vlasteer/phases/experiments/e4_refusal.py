@@ -181,6 +181,13 @@ def experiment_e4(run: RunDir, res: Results) -> Experiment | None:
         "Leave one condition out: q̂ at α from the other conditions' rows, tested on the held-out condition's "
         "rows (transfer to a condition the calibration never saw).",
     ]
+    h = run.config.head
+    if h.ensemble > 1:
+        notes.append(
+            f"Beyond the paper: ψ is an ensemble of {h.ensemble} heads (seeds {h.seed}…{h.seed + h.ensemble - 1}), "
+            f"scored mean − {h.ensemble_spread:g} × sd of their predictions, so it falls where they disagree; "
+            'q̂ is calibrated on that score (docs/lfp.md, "How stable is the gate?").'
+        )
     if threshold.warning:
         notes.append(f"Calibration warning: {threshold.warning}")
     return Experiment(
