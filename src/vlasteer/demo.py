@@ -1,6 +1,6 @@
 """``vlasteer demo``: the whole method on the built-in tabletop, ending with a report.
 
-    vlasteer demo                         # the `demo` preset into runs/demo (about 39 minutes on 2 CPU cores)
+    vlasteer demo                         # the `demo` preset into runs/demo (about 34-39 minutes on 2 CPU cores)
     vlasteer demo --quick                 # the `quick` preset into runs/quick (a few minutes; what CI runs)
     vlasteer demo --run runs/mine --evaluate.rollouts 20     # any pipeline flag works here too
     vlasteer demo --preset paper --run runs/paper             # any preset (--config NAME is its alias)

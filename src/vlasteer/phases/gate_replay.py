@@ -46,7 +46,7 @@ class E1Pairs:
 def e1_pairs(run: RunDir) -> E1Pairs:
     """Every E1 (task, condition, perturbation, seed) with an ok π^NR and an ok VLA episode."""
     df = run.store.episodes()
-    df = df[df["error"].isna()] if "error" in df else df
+    df = df[df["error"].isna()]  # an errored episode has no outcome to replay
     key = ["task", "condition", "perturbation", "seed"]
     nr = df[df["job"].str.startswith("eval/nr/")].set_index(key)
     vla = df[df["job"].str.startswith("eval/vla/")].set_index(key)
