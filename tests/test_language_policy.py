@@ -7,6 +7,8 @@ own tests drive it with the real models.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -176,6 +178,39 @@ def test_fit_resumes_after_a_kill_to_the_same_weights(tmp_path):
     for k, v in ref.net.state_dict().items():
         torch.testing.assert_close(resumed.net.state_dict()[k], v, rtol=0, atol=0)
     assert len(list(tmp_path.glob("step_*"))) == cfg.keep_checkpoints
+
+
+def test_fit_trains_on_its_threads_restores_the_caller_s_and_resumes_across_thread_counts(tmp_path):
+    """``threads`` holds only while training: the caller's thread count comes back, even when training fails,
+    and a checkpoint made on one thread resumes on two (the count is not part of the data or the maths)."""
+
+    class CountsThreads(LinearLFP):
+        def loss(self, observations, tasks, targets):
+            self.threads_seen.append(torch.get_num_threads())
+            return super().loss(observations, tasks, targets)
+
+    before = torch.get_num_threads()
+    ds = make_dataset(12)
+    model = CountsThreads()
+    model.threads_seen = []
+    fit(model, ds, TrainConfig(learning_rate=0.05, batch_size=4, max_steps=2, threads=2), progress=False)
+    assert model.threads_seen == [2, 2]
+    assert torch.get_num_threads() == before
+    failing = LinearLFP(fail_at_call=1)
+    with pytest.raises(KeyboardInterrupt):
+        fit(
+            failing, ds, TrainConfig(learning_rate=0.05, batch_size=4, max_steps=2, threads=2), progress=False
+        )
+    assert torch.get_num_threads() == before
+
+    one = TrainConfig(learning_rate=0.05, batch_size=3, max_steps=4, checkpoint_every=2)
+    fit(LinearLFP(), ds, dataclasses.replace(one, max_steps=2), checkpoint_dir=tmp_path, progress=False)
+    summary = fit(
+        LinearLFP(), ds, dataclasses.replace(one, threads=2), checkpoint_dir=tmp_path, progress=False
+    )
+    assert summary.resumed_from == 2
+    with pytest.raises(ConfigError, match="threads must be >= 1"):
+        TrainConfig(threads=0)
 
 
 def test_fit_refuses_to_resume_on_other_data(tmp_path):

@@ -374,8 +374,14 @@ class TrainConfig:
     """Write a resumable checkpoint every this many steps (and always at the end)."""
     keep_checkpoints: int = 2
     """How many step checkpoints to keep; older ones are deleted."""
+    threads: int = 1
+    """torch CPU threads while training (restored afterwards). Weights are reproducible for a fixed count,
+    and differ in the last bits between counts; 2 trains the built-in LFP about 1.5× as fast on a quiet
+    2-core machine (docs/lfp.md, "Training on two threads")."""
 
     def __post_init__(self) -> None:
+        if self.threads < 1:
+            raise ConfigError(f"threads must be >= 1, got {self.threads}")
         if not (self.learning_rate > 0 and math.isfinite(self.learning_rate)):
             raise ConfigError(f"learning_rate must be a positive number, got {self.learning_rate}")
         if self.weight_decay < 0:
@@ -532,7 +538,7 @@ def _checkpoints(checkpoint_dir: Path) -> list[tuple[int, Path]]:
 def _resume_key(dataset: LanguageDataset, config: TrainConfig) -> dict[str, Any]:
     # max_steps and checkpoint cadence may change between runs; anything that changes the maths may not
     keep = {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
-    for name in ("max_steps", "checkpoint_every", "keep_checkpoints"):
+    for name in ("max_steps", "checkpoint_every", "keep_checkpoints", "threads"):
         keep.pop(name)
     return {"dataset": dataset.fingerprint(), "rows": len(dataset), "config": keep}
 
@@ -641,6 +647,8 @@ def fit(
     t0 = time.perf_counter()
     model.set_training(True)
     bar = tqdm(total=total, initial=start, desc=desc, disable=not progress, dynamic_ncols=True)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(config.threads)
     try:
         for step in range(start, total):
             rows = _step_rows(len(dataset), config, step)
@@ -669,6 +677,7 @@ def fit(
             if ckpt_root is not None and (done % config.checkpoint_every == 0 or done == total):
                 save_checkpoint(done)
     finally:
+        torch.set_num_threads(threads)
         bar.close()
         model.set_training(False)
     return TrainSummary(
