@@ -81,7 +81,8 @@ def main() -> int:
         )
     run = RunDir(cfg)
     t0 = time.perf_counter()
-    pairs = e1_pairs(run)
+    episodes = run.store.episodes()  # read once: the E1 pairs and the stored π^CP both come from it
+    pairs = e1_pairs(run, episodes)
     features = lambda specs: rft_features(run, specs)  # noqa: E731
     data = head_data(run, features)
     e1_feats = features(list(pairs.specs))
@@ -103,7 +104,7 @@ def main() -> int:
 
     threshold = load_threshold(run.threshold_path)
     own = gate_outcome(pairs, pairs.psi, threshold, pairs.psi)
-    stored = _stored_cp(run, pairs)
+    stored = _stored_cp(episodes, pairs)
     replayed = replay(pairs, threshold.steer(pairs.psi, [s.task for s in pairs.specs]))
     if stored is not None and not np.array_equal(stored, replayed):
         raise SystemExit(
@@ -152,8 +153,7 @@ def main() -> int:
     return 0
 
 
-def _stored_cp(run: RunDir, pairs) -> np.ndarray | None:
-    df = run.store.episodes()
+def _stored_cp(df, pairs) -> np.ndarray | None:
     cp = df[df["job"].str.startswith("eval/cp/")].set_index(["task", "condition", "perturbation", "seed"])
     keys = [(s.task, s.condition, s.perturbation, s.seed) for s in pairs.specs]
     if not all(k in cp.index for k in keys):

@@ -43,9 +43,12 @@ class E1Pairs:
     """(N,) ψ(o_0) that π^NR's episode recorded: the run's own head."""
 
 
-def e1_pairs(run: RunDir) -> E1Pairs:
-    """Every E1 (task, condition, perturbation, seed) with an ok π^NR and an ok VLA episode."""
-    df = run.store.episodes()
+def e1_pairs(run: RunDir, episodes=None) -> E1Pairs:
+    """Every E1 (task, condition, perturbation, seed) with an ok π^NR and an ok VLA episode.
+
+    ``episodes``: the store's episode table when the caller has read it already (one pass over the store).
+    """
+    df = run.store.episodes() if episodes is None else episodes
     df = df[df["error"].isna()]  # an errored episode has no outcome to replay
     key = ["task", "condition", "perturbation", "seed"]
     nr = df[df["job"].str.startswith("eval/nr/")].set_index(key)
