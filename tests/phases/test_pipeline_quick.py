@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 
 from vlasteer.phases.pipeline import main as pipeline_main
+from vlasteer.phases.snapshot import load_snapshot
 from vlasteer.results import load_experiments
 
 pytestmark = pytest.mark.slow
@@ -194,10 +195,16 @@ def test_e6_times_vla_only_sync_and_async_in_both_regimes(quick_run: dict) -> No
     rows = {(r["config"], r["regime"]): r for r in exp.series["latency"]}
     configs = ("VLA only", "steered sync", "steered async")
     assert set(rows) == {(c, g) for c in configs for g in ("free", "paced")}
+    latency = load_snapshot(quick_run["run"] / "config.json").evaluate.latency
+    assert latency.repeats == 2
     for r in rows.values():
         assert r["total_ms"] > 0
         assert r["replan_hz"] > 0
-        assert r["n"] > 0
+        # every arm ran once per repeat, on new seeds: success pools the runs, the Hz ratio is their median
+        assert r["repeats"] == latency.repeats
+        assert r["n"] == latency.repeats * latency.episodes
+        low, high = r["hz_vs_vla_only_range"]
+        assert low <= r["hz_vs_vla_only"] <= high
     for g in ("free", "paced"):
         assert rows[("VLA only", g)]["lfp_ms"] is None
         assert rows[("steered sync", g)]["lfp_ms"] > 0  # sync waits for π^RFT on every replan step

@@ -285,3 +285,23 @@ def test_every_command_takes_the_same_preset_names_and_the_config_alias(tmp_path
         cfg = stage_config(["--run", str(tmp_path / "r"), *argv], "vlasteer sft", "x")
         assert cfg.exp == PRESETS["quick"].exp
     assert not names_a_preset(["--run", "r", "--sft.train.max-steps", "2"])
+
+
+@pytest.mark.parametrize(("cores", "threads"), [(1, 1), (2, 2), (16, 2)])
+def test_the_demo_trains_the_lfp_on_two_threads_where_it_has_two_cores(
+    monkeypatch: pytest.MonkeyPatch, cores: int, threads: int
+) -> None:
+    """The LFP trains in the driver while the workers wait, so on 2+ cores its loop takes two threads."""
+    from vlasteer.phases import presets
+
+    monkeypatch.setattr(presets, "usable_cores", lambda: cores)
+    demo = presets._demo()
+    assert demo.sft.train.threads == threads
+    assert demo.sft.onpolicy_train.threads == threads
+    assert demo.rft.train.threads == threads
+    assert demo.vla_sft.threads == threads
+    assert demo.executor == ("process" if cores >= 2 else "inprocess")
+    # only the thread count differs from the preset's hyperparameters
+    assert replace(demo.sft.train, threads=1) == replace(
+        presets.train_preset("builtin", "sft"), max_steps=250
+    )

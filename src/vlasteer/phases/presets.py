@@ -77,10 +77,10 @@ def _quick() -> PipelineConfig:
             compose_rollouts=3,
             compose_methods=("vla", "rft", "cp"),
             sweep_splits=5,
-            # E3, E5, E6 at CI sizes: E5 searches one task, E6 times 2 short episodes per arm
+            # E3, E5, E6 at CI sizes: E5 searches one task, E6 times 2 short episodes per arm, twice
             ablation=AblationConfig(enabled=True, tasks=("cube_sort",), rollouts=2),
             scaling=ScalingConfig(sizes=(1, 3), rollouts=1),
-            latency=LatencyConfig(episodes=2, max_steps=50),
+            latency=LatencyConfig(episodes=2, max_steps=50, repeats=2),
         ),
     )
 
@@ -94,7 +94,10 @@ def usable_cores() -> int:
 
 
 def _demo() -> PipelineConfig:
-    # about 34-39 minutes on 2 CPU cores (docs/pipeline.md), far over the 20-minute target of issue 18
+    # the LFP (and π^VLA-SFT) train in the driver while the process workers wait: on 2 cores the loop takes both
+    # (1.58x the steps/s of one thread on dev-r1's D_nar, docs/results/lfp_train_threads.json). Weights
+    # differ in their last bits between thread counts, as results do between executors' machines.
+    threads = 2 if usable_cores() >= 2 else 1
     return PipelineConfig(
         run=Path("runs/demo"),
         batch_size=64,
@@ -104,7 +107,11 @@ def _demo() -> PipelineConfig:
         exp=ExpConfig(rollouts=16),
         # two on-policy narration rounds: π^SFT's closed-loop label accuracy on CubeSort 0.47 -> 0.77 after one
         # (docs/lfp.md, "On-policy narration")
-        sft=SFTConfig(train=replace(train_preset("builtin", "sft"), max_steps=250), onpolicy_rounds=2),
+        sft=SFTConfig(
+            train=replace(train_preset("builtin", "sft"), max_steps=250, threads=threads),
+            onpolicy_rounds=2,
+            onpolicy_train=replace(SFTConfig().onpolicy_train, threads=threads),
+        ),
         # π^SFT closed loop is an arm of the search, and RFT distils only contexts whose Δ̂(ℓ*) has a positive
         # lower 95 % bound: on the development block π^RFT (never refusing) then gains +11.0 pp [+2.8, +19.1]
         # over the VLA, where distilling every ℓ* gained −0.5 [−9.1, +8.1] (docs/lfp.md, the ablation table)
@@ -117,7 +124,7 @@ def _demo() -> PipelineConfig:
             rollouts=10,
             round_size=24,
             max_rounds=3,
-            train=replace(train_preset("builtin", "rft"), max_steps=80),
+            train=replace(train_preset("builtin", "rft"), max_steps=80, threads=threads),
             distil="lcb",
         ),
         # the gate learns π^RFT's own improvement: with the search's Δ̂ of ℓ* it let π^RFT steer where it
@@ -149,6 +156,7 @@ def _demo() -> PipelineConfig:
         # stable is the gate?", bench/gate_stability.py
         head=ImprovementHeadConfig(ensemble=5, ensemble_spread=2.0),
         calibrate=CalibrateConfig(perturbations=("sood1", "sood2"), rollouts=5),
+        vla_sft=VLASFTConfig(threads=threads),
         evaluate=EvaluateConfig(
             methods=("vla", "vla_sft", "base", "sft", "rft", "cp", "nr"),
             conditions=("nominal", "viewpoint", "distractors", "viewpoint_distractors"),
@@ -164,7 +172,8 @@ def _demo() -> PipelineConfig:
             # E3, E5, E6 sized to add about 3 minutes (docs/pipeline.md)
             ablation=AblationConfig(enabled=True, tasks=("cube_sort", "marker_block"), rollouts=4),
             scaling=ScalingConfig(sizes=(3, 10), rollouts=2),
-            latency=LatencyConfig(episodes=4, max_steps=150),
+            # three interleaved runs per arm: one free-running arm lasts about a second (docs/deployment.md)
+            latency=LatencyConfig(episodes=4, max_steps=150, repeats=3),
         ),
     )
 

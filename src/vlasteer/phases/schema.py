@@ -233,9 +233,11 @@ class VLASFTConfig:
     """AdamW learning rate (lower than training from scratch: it fine-tunes)."""
     weight_decay: float = 1e-4
     """AdamW weight decay."""
+    threads: int = 1
+    """torch CPU threads while fine-tuning (restored afterwards), as ``TrainConfig.threads`` for the LFP."""
 
     def __post_init__(self) -> None:
-        _positive(self, "steps", "batch_size")
+        _positive(self, "steps", "batch_size", "threads")
         if not self.lr > 0:
             raise ConfigError(f"vla_sft.lr must be positive, got {self.lr}")
 

@@ -84,12 +84,17 @@ class LatencyConfig:
     """free (as fast as the CPU goes) and/or paced (each replan round takes at least h / CONTROL_HZ)."""
     max_steps: int | None = None
     """Cap every timed episode at this many control steps (None: the task's own limit)."""
+    repeats: int = 3
+    """Runs of every arm per regime, interleaved (in reverse order on odd repeats, so drifting load falls on
+    every arm): timings are medians over them, success pools them. One free-running arm of 4 episodes lasts
+    about a second, and five single runs on one π^RFT read async / VLA-only 0.87-1.02 (docs/deployment.md)."""
     async_lfp: str = "auto"
     """Where the async arm's LFP runs: ``thread`` (a worker thread of this process), ``process`` (its own
     process, ``deploy/lfp_process.py``) or ``auto`` (process for a CPU LFP on a machine with 2 or more cores)."""
 
     def __post_init__(self) -> None:
         _positive(self, "episodes")
+        _positive(self, "repeats")
         check_name("evaluate.latency.async_lfp", self.async_lfp, ("auto", "thread", "process"))
         for r in self.regimes:
             check_name("evaluate.latency.regimes", r, ("free", "paced"))

@@ -106,15 +106,20 @@ def train_vla_sft(
         disable=not run.config.progress,
         dynamic_ncols=True,
     )
-    for _ in bar:
-        ii = torch.randint(0, n, (min(c.batch_size, n),), generator=gen)
-        cond = net.encode(agent[ii], wrist[ii], state[ii], table[prompt_idx[ii]])
-        loss = net.flow_loss(cond, actions[ii], gen)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        losses.append(loss.item())
-        bar.set_postfix(loss=f"{losses[-1]:.3f}", refresh=False)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(c.threads)
+    try:
+        for _ in bar:
+            ii = torch.randint(0, n, (min(c.batch_size, n),), generator=gen)
+            cond = net.encode(agent[ii], wrist[ii], state[ii], table[prompt_idx[ii]])
+            loss = net.flow_loss(cond, actions[ii], gen)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            losses.append(loss.item())
+            bar.set_postfix(loss=f"{losses[-1]:.3f}", refresh=False)
+    finally:
+        torch.set_num_threads(threads)
     net.eval()
     summary = {
         "samples": n,

@@ -69,7 +69,7 @@ def experiment_e6(run: RunDir) -> Experiment:
             [("vla_only", None), ("sync", "rft"), ("async", "rft_process" if where == "process" else "rft")],
             specs_for,
             regimes=e.latency.regimes,
-            repeats=1,
+            repeats=e.latency.repeats,
             period_s=period,
             seed=c.seed,
             lfp=lfps,
@@ -102,6 +102,8 @@ def experiment_e6(run: RunDir) -> Experiment:
                 "total_ms": ms(r["total_ms"]),
                 "replan_hz": ms(r["replan_hz"]),
                 "hz_vs_vla_only": ms(r["hz_vs_vla_only"]),
+                "hz_vs_vla_only_range": [ms(r["hz_vs_vla_only_min"]), ms(r["hz_vs_vla_only_max"])],
+                "repeats": int(r["repeats"]),
                 "replan_rounds": int(r["replan_rounds"]),
                 "successes": round(r["success"] * r["episodes"]) if r["episodes"] else 0,
                 "n": int(r["episodes"]),
@@ -156,7 +158,7 @@ def experiment_e6(run: RunDir) -> Experiment:
         )
     capped = f", each capped at {e.latency.max_steps} control steps" if e.latency.max_steps else ""
     notes = [
-        f"{e.latency.episodes} episodes per (config, regime){capped}, training tasks in turn, scene "
+        f"{e.latency.episodes} episodes per (config, regime, repeat){capped}, training tasks in turn, scene "
         f"{c.exp.condition!r} (the LFP's training scene), instruction {e.latency.perturbation!r}; one batch of "
         f"{env.num_envs} environments, so one replan round is one batched VLA (and LFP) call.",
         "Steered configs run the run's π^RFT with its improvement head as an NR gate (ψ computed at o_0, every "
@@ -170,8 +172,9 @@ def experiment_e6(run: RunDir) -> Experiment:
         ),
         "total ms = wall time per replan round, everything included (VLA, LFP on the path, environment, clock "
         "waits); replan Hz = rounds per second. paced: every round takes at least h / CONTROL_HZ, as on a robot.",
-        f"Measured on this run's machine ({c.device} LFP, built-in VLA) in {seconds:.0f} s; timings are from one "
-        "run each (no repeats), so load from other processes shows up in them.",
+        f"Measured on this run's machine ({c.device} LFP, built-in VLA) in {seconds:.0f} s; timings are medians "
+        f"over {e.latency.repeats} interleaved run(s) per arm (new seeds each; success pools them), so load from "
+        "other processes shows up in them less.",
     ]
     return Experiment(
         "E6",
