@@ -4,7 +4,8 @@
         --arm all=A --arm sft_arm=B --arm sft_arm+lcb=C --json docs/results/rft_levers_development.json
 
 Each RUN is a run directory on which ``bench/training_condition.py --seed-block development`` has run
-(``--methods vla,sft,nr`` on the ``--base`` run, ``--methods nr`` on the others). The runs must share their
+(``--methods vla,sft,nr`` on the ``--base`` run, ``--methods nr`` on the others; ``--method rft`` or ``cp``
+compares those methods instead, each arm's own gate included). The runs must share their
 seed block and run seed, so the bench's episodes have the same seeds in every run: differences are paired
 per (task, seed), pooled over tasks (``vlasteer.stats.paired.pooled_difference``), each with its 95 %
 interval and three-valued verdict. NR is each run's π^RFT never refusing, so the gate plays no part.
@@ -35,16 +36,22 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--base", type=Path, required=True, help="run whose store holds the vla and sft episodes")
     ap.add_argument(
-        "--arm", action="append", required=True, help="LABEL=RUN: a run whose nr episodes are π^RFT"
+        "--arm", action="append", required=True, help="LABEL=RUN: a run whose --method episodes are compared"
+    )
+    ap.add_argument(
+        "--method",
+        default="nr",
+        choices=("nr", "rft", "cp"),
+        help="each arm's method: nr (π^RFT never refusing, the default), rft (its threshold-0 gate) or cp",
     )
     ap.add_argument("--json", default="", help="write the table here")
     args = ap.parse_args()
     arms = {"VLA": outcomes(args.base, "vla"), "SFT": outcomes(args.base, "sft")}
     for spec in args.arm:
         label, _, run = spec.partition("=")
-        arms[f"RFT[{label}]"] = outcomes(Path(run), "nr")
+        arms[f"{args.method.upper()}[{label}]"] = outcomes(Path(run), args.method)
     tasks = sorted({t for t, _ in arms["VLA"]})
-    rft = [k for k in arms if k.startswith("RFT[")]
+    rft = [k for k in arms if k.endswith("]")]
     pairs = [(r, "VLA") for r in rft] + [("SFT", "VLA")] + [(r, "SFT") for r in rft]
     pairs += [(b, a) for i, a in enumerate(rft) for b in rft[i + 1 :]]
     out = {"arms": {k: {"n": len(v), "rate": float(np.mean(list(v.values())))} for k, v in arms.items()}}
@@ -63,6 +70,7 @@ def main() -> int:
         out["per_task"][t] = {
             k: float(np.mean([v[(tt, s)] for (tt, s) in v if tt == t])) for k, v in arms.items()
         }
+        print(f"  {t}: " + ", ".join(f"{k} {100 * v:.0f} %" for k, v in out["per_task"][t].items()))
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=1))
     return 0

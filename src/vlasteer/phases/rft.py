@@ -41,6 +41,8 @@ from vlasteer.phases.search import sft_closed_loop
 if TYPE_CHECKING:
     import pandas as pd
 
+    from vlasteer.language_policy import LanguageDataset
+
 
 def sequence_digest(sequence: list[str]) -> str:
     """A short stable name for a language sequence (store job names)."""
@@ -185,6 +187,45 @@ def d_rft_rows(
     return rows, per_pair
 
 
+def sft_dataset_name(run: RunDir) -> str:
+    """The dataset π^SFT last trained on: D_nar, or the last on-policy round's D_nar_round{r}."""
+    rounds = run.config.sft.onpolicy_rounds
+    return f"nar_round{rounds}" if rounds else "nar"
+
+
+def replay_rows(run: RunDir, d_rft: LanguageDataset, seed_offset: int = 0) -> LanguageDataset | None:
+    """``rft.replay`` rows of π^SFT's training data per D_RFT row, from instructions D_RFT has none of.
+
+    Drawn without replacement with the run's seed (all of them when there are fewer); None when
+    ``rft.replay`` is 0 or no such row exists.
+    """
+    from vlasteer.language_policy import load_run_dataset
+
+    want = round(run.config.rft.replay * len(d_rft))
+    if want <= 0:
+        return None
+    sft = load_run_dataset(run.root, sft_dataset_name(run))
+    told = set(d_rft.task)
+    pool = np.array([i for i, t in enumerate(sft.task) if t not in told], dtype=np.int64)
+    if not len(pool):
+        return None
+    rng = np.random.default_rng(run.config.seed + seed_offset)
+    pick = np.sort(rng.choice(pool, size=min(want, len(pool)), replace=False))
+    return sft.subset(pick)
+
+
+def training_set(run: RunDir, d_rft: LanguageDataset, seed_offset: int = 0) -> tuple[LanguageDataset, dict]:
+    """What RFT fine-tunes on: D_RFT plus its replay rows (``replay_rows``), and a summary of the replay."""
+    from vlasteer.language_policy import LanguageDataset
+
+    extra = replay_rows(run, d_rft, seed_offset)
+    if extra is None:
+        return d_rft, {"rows": 0}
+    summary = {"rows": len(extra), "per_d_rft_row": run.config.rft.replay, "from": sft_dataset_name(run)}
+    summary["instructions"] = sorted(set(extra.task))
+    return LanguageDataset.concat([d_rft, extra]), summary
+
+
 def run_rft(run: RunDir, prefix: str = "rft") -> dict:
     """Collect D_RFT (store jobs named ``prefix/...``) and fine-tune π^RFT from the run's π^SFT."""
     from vlasteer.language_policy import load_run_dataset
@@ -210,8 +251,9 @@ def run_rft(run: RunDir, prefix: str = "rft") -> dict:
         write_json(run.path("datasets", "D_rft.json"), info)
         run.mark_finished("rft", time.perf_counter() - t0, rows=0, checkpoint=str(out))
         return info
+    data, info["replay"] = training_set(run, load_run_dataset(run.root, "rft"))
     summary = train_lfp(
-        load_run_dataset(run.root, "rft"),
+        data,
         run.checkpoint("rft"),
         c.rft.train,
         init=require(run.checkpoint("sft"), "sft"),

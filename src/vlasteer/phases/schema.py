@@ -189,9 +189,17 @@ class RFTConfig:
     95 % bound Δ̂ − 1.96·s.e. > 0, which also guards against the winner's curse of picking the best of N noisy
     estimates). A context left out adds no D_RFT rows; with none left, π^RFT is π^SFT."""
 
+    replay: float = 0.0
+    """Beyond the paper: rows of π^SFT's own training data (D_nar and its on-policy rounds) added to RFT's
+    fine-tune, this many per D_RFT row, drawn from the instructions D_RFT has no row for. RFT then keeps
+    π^SFT where it distils nothing instead of moving it with the distilled contexts' rows. 0: the paper's
+    D_RFT alone."""
+
     def __post_init__(self) -> None:
         _positive(self, "rollouts", "round_size", "max_rounds")
         check_name("rft.distil rule", self.distil, ("all", "positive", "lcb"))
+        if not self.replay >= 0:
+            raise ConfigError(f"rft.replay must be >= 0 (0: D_RFT alone), got {self.replay}")
 
 
 @dataclass(frozen=True)

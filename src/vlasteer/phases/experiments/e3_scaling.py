@@ -114,10 +114,13 @@ def rft_rows(run: RunDir, size: int) -> np.ndarray:
 def rft_steps(run: RunDir, size: int) -> tuple[int, int]:
     """(optimiser steps, D_RFT rows) of π^RFT_s: the full-data steps times the subset's share of the rows."""
     from vlasteer.language_policy import load_run_dataset
+    from vlasteer.phases.rft import training_set
 
-    n = len(load_run_dataset(run.root, "rft"))
+    d_rft = load_run_dataset(run.root, "rft")
+    n = len(d_rft)
     rows = len(rft_rows(run, size))
-    full = run.config.rft.train.total_steps(n)
+    # the run's π^RFT trained on D_RFT and its replay rows (rft.replay): the same steps, the same share
+    full = run.config.rft.train.total_steps(len(training_set(run, d_rft)[0]))
     return (full if size == run.config.rft.rollouts else max(1, math.ceil(full * rows / n))), rows
 
 
@@ -125,6 +128,7 @@ def train_rft(run: RunDir, size: int) -> Path:
     """π^RFT_s (the run's π^RFT when s = K'), trained for ``rft_steps``."""
     from vlasteer.language_policy import load_run_dataset
     from vlasteer.lfps import train_lfp
+    from vlasteer.phases.rft import training_set
 
     c = run.config
     if size == c.rft.rollouts:
@@ -137,12 +141,14 @@ def train_rft(run: RunDir, size: int) -> Path:
         )
     steps, _ = rft_steps(run, size)
     bs = c.rft.train.batch_size
+    # with rft.replay, the subset gets its own replay rows in the same proportion as the run's π^RFT
+    data, _ = training_set(run, load_run_dataset(run.root, "rft").subset(index), seed_offset=size)
     # max_steps decides; epochs only has to be large enough not to stop it earlier
     train = dataclasses.replace(
-        c.rft.train, max_steps=steps, epochs=max(c.rft.train.epochs, math.ceil(steps * bs / len(index)))
+        c.rft.train, max_steps=steps, epochs=max(c.rft.train.epochs, math.ceil(steps * bs / len(data)))
     )
     summary = train_lfp(
-        load_run_dataset(run.root, "rft").subset(index),
+        data,
         out,
         train,
         init=require(run.checkpoint("sft"), "sft"),
@@ -150,7 +156,9 @@ def train_rft(run: RunDir, size: int) -> Path:
         progress=c.progress,
     )
     print(
-        f"scaling: π^RFT_{size}: {summary.steps} steps on {len(index)} D_RFT rows -> {out}", file=sys.stderr
+        f"scaling: π^RFT_{size}: {summary.steps} steps on {len(index)} D_RFT rows "
+        f"(+{len(data) - len(index)} replayed) -> {out}",
+        file=sys.stderr,
     )
     return out
 
