@@ -300,6 +300,7 @@ def test_the_demo_trains_the_lfp_on_two_threads_where_it_has_two_cores(
     assert demo.sft.onpolicy_train.threads == threads
     assert demo.rft.train.threads == threads
     assert demo.vla_sft.threads == threads
+    assert demo.rft.replay == 1.0  # the same on any machine
     assert demo.executor == ("process" if cores >= 2 else "inprocess")
     # only the thread count differs from the preset's hyperparameters
     assert replace(demo.sft.train, threads=1) == replace(

@@ -49,7 +49,8 @@ def test_replay_rows_come_from_sfts_last_set_and_other_instructions(tmp_path: Pa
     run = _run(tmp_path, replay=1.0)
     d_rft = _rows(["pick a"] * 5, "rft")
     extra = replay_rows(run, d_rft)
-    assert extra is not None and len(extra) == 5  # one per D_RFT row
+    assert extra is not None
+    assert len(extra) == 5  # one per D_RFT row
     assert set(extra.task) <= {"pick b", "pick c"}  # nothing D_RFT was told
     assert all(t.startswith("round ") for t in extra.target)  # the final round's rows, not D_nar's
     assert len(set(extra.target)) == 5  # drawn without replacement
@@ -63,7 +64,8 @@ def test_the_training_set_is_d_rft_then_its_replay(tmp_path: Path) -> None:
     data, summary = training_set(run, d_rft)
     assert len(data) == 9
     assert data.target[:3] == d_rft.target
-    assert summary["rows"] == 6 and summary["from"] == "nar_round2"
+    assert summary["rows"] == 6
+    assert summary["from"] == "nar_round2"
     assert summary["instructions"] == sorted(set(data.task[3:]))
 
 
@@ -75,16 +77,18 @@ def test_replay_takes_what_there_is_and_nothing_when_off(tmp_path: Path) -> None
     assert replay_rows(run, everything) is None  # every instruction distilled: nothing to keep
     off = _run(tmp_path / "off", replay=0.0)
     data, summary = training_set(off, d_rft)
-    assert data is d_rft and summary == {"rows": 0}
+    assert data is d_rft
+    assert summary == {"rows": 0}
 
 
 def test_without_onpolicy_rounds_replay_draws_from_d_nar(tmp_path: Path) -> None:
     run = _run(tmp_path, replay=1.0, rounds=0)
     assert sft_dataset_name(run) == "nar"
     extra = replay_rows(run, _rows(["pick a"] * 2, "rft"))
-    assert set(extra.task) == {"pick b"} and all(t.startswith("nar ") for t in extra.target)
+    assert set(extra.task) == {"pick b"}
+    assert all(t.startswith("nar ") for t in extra.target)
 
 
 def test_a_negative_replay_is_an_error_that_names_the_field() -> None:
-    with pytest.raises(ConfigError, match="rft.replay"):
+    with pytest.raises(ConfigError, match=r"rft\.replay"):
         RFTConfig(replay=-0.5)

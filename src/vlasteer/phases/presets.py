@@ -126,6 +126,11 @@ def _demo() -> PipelineConfig:
             max_rounds=3,
             train=replace(train_preset("builtin", "rft"), max_steps=80, threads=threads),
             distil="lcb",
+            # beside each D_RFT row one row of π^SFT's own training data from a task RFT does not distil:
+            # on the development block π^RFT never refusing (NR) lost 10.0 pp [-14.8, -5.2] to π^SFT in the
+            # training scene without it (bowl_drawer 72 -> 52 %), and +0.6 [-2.5, +3.6] with it; RFT - VLA
+            # +7.4 -> +11.1, CP - VLA +0.0 -> +6.6 there (docs/lfp.md, "Replay: RFT without forgetting")
+            replay=1.0,
         ),
         # the gate learns π^RFT's own improvement: with the search's Δ̂ of ℓ* it let π^RFT steer where it
         # hurt (docs/lfp.md, "What the head should predict"); 24 + 24 rollouts per (task, context)
