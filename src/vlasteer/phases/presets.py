@@ -1,7 +1,7 @@
 """The named presets of a run (``--preset NAME``; ``--config NAME`` is the alias docs/libero.md uses).
 
 - ``quick``: CI sizes, the whole pipeline in a few minutes on 2 CPU cores (2 tasks, a handful of rollouts);
-- ``demo``: the ``vlasteer demo`` sizes, every training task, about 34-39 minutes on 2 CPU cores (docs/pipeline.md);
+- ``demo``: the ``vlasteer demo`` sizes, every training task, 16:29 on 2 CPU cores on the last final run (docs/pipeline.md);
 - ``paper``: the paper's sizes (K = 50, N = 16, M = 25 / G = 8 / +75, K' = 50, N_cal = 20, 50 evaluation
   rollouts per combination). Hours on a CPU; use ``--executor ray`` on a cluster.
 - ``libero-ood``: the same sizes on LIBERO-OOD with pi0.5 behind an openpi server, the Qwen3-VL LFP, a VLM
