@@ -96,7 +96,7 @@ def usable_cores() -> int:
 def _demo() -> PipelineConfig:
     # the LFP (and π^VLA-SFT) train in the driver while the process workers wait: on 2 cores the loop takes both
     # (1.58x the steps/s of one thread on dev-r1's D_nar, docs/results/lfp_train_threads.json). Weights
-    # differ in their last bits between thread counts, as results do between executors' machines.
+    # differ in their last bits between thread counts, so a one-core machine's run differs from a two-core one's.
     threads = 2 if usable_cores() >= 2 else 1
     return PipelineConfig(
         run=Path("runs/demo"),
