@@ -9,6 +9,11 @@ visited. Closed loop, the LFP's language moves the VLA into states of its own, a
 what stalls an episode. This rolls ``ClosedLoopLFP`` in the LFP's scene on every training task and
 compares the prompt at every replan step with the simulator's current subtask (``env.current_subtask``,
 recorded by the rollout engine): per task, success and the fraction of replan steps whose label agrees.
+
+To say where the wrong labels are, each row also splits them: ``errors_at_boundary`` is the share of wrong
+labels within one replan step of a change of the simulator's subtask (a label that lags or leads the change:
+the frame there can show either subtask), and ``confusions`` the most frequent (subtask, said) pairs.
+``seeds`` and ``successes`` list every episode, so two LFPs benched on the same seeds can be paired.
 """
 
 from __future__ import annotations
@@ -31,6 +36,38 @@ from vlasteer.phases.rundir import block_seed
 from vlasteer.rollouts.language_sources import ClosedLoopLFP
 from vlasteer.rollouts.rollout import run_episodes
 from vlasteer.vlas.builtin import load_builtin_vla
+
+
+def near_boundary(subtasks: list[str]) -> np.ndarray:
+    """(T,) bool: replan step t is within one step of a change of the subtask (t-1 → t or t → t+1)."""
+    s = np.asarray(subtasks, dtype=object)
+    change = np.zeros(len(s), dtype=bool)
+    if len(s) > 1:
+        diff = s[1:] != s[:-1]
+        change[1:] |= diff
+        change[:-1] |= diff
+    return change
+
+
+def error_breakdown(results, top: int = 3) -> dict:
+    """Of the wrong labels in ``results``: the share near a subtask change, and the top (subtask, said) pairs."""
+    wrong = boundary = 0
+    pairs: dict[tuple[str, str], int] = {}
+    for r in results:
+        said, truth = list(r.prompts), list(r.subtasks)[: len(r.prompts)]
+        near = near_boundary(truth)
+        for p, s, b in zip(said, truth, near, strict=False):
+            if p != s:
+                wrong += 1
+                boundary += int(b)
+                pairs[(s, p)] = pairs.get((s, p), 0) + 1
+    common = sorted(pairs.items(), key=lambda kv: -kv[1])[:top]
+    return {
+        "wrong_labels": wrong,
+        "errors_at_boundary": boundary / wrong if wrong else float("nan"),
+        "confusions": [{"subtask": s, "said": p, "count": n} for (s, p), n in common],
+    }
+
 
 SEED0 = 600_000
 """Far from the VLA's demonstrations and every pipeline stage's seeds (in the evaluation block; the other
@@ -65,12 +102,19 @@ def main() -> None:
                 "task": task,
                 "episodes": len(mine),
                 "success": float(np.mean([r.success for r in mine])),
+                "seeds": [int(r.spec.seed) for r in mine],
+                "successes": [bool(r.success) for r in mine],
                 "label_accuracy": float(np.mean(agree)),
+                **error_breakdown(mine),
             }
         )
+        r = rows[-1]
         print(
-            f"{task:14s} success {rows[-1]['success']:.2f}  label accuracy {rows[-1]['label_accuracy']:.2f}"
+            f"{task:14s} success {r['success']:.2f}  label accuracy {r['label_accuracy']:.2f}  "
+            f"wrong labels at a subtask change {r['errors_at_boundary']:.2f} of {r['wrong_labels']}"
         )
+        for c in r["confusions"]:
+            print(f"    {c['count']:4d} x  subtask {c['subtask']!r}  said {c['said']!r}")
     out = {
         "lfp": args.lfp,
         "condition": args.condition,

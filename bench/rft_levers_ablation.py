@@ -5,7 +5,9 @@
 
 Each RUN is a run directory on which ``bench/training_condition.py --seed-block development`` has run
 (``--methods vla,sft,nr`` on the ``--base`` run, ``--methods nr`` on the others; ``--method rft`` or ``cp``
-compares those methods instead, each arm's own gate included). The runs must share their
+compares those methods instead, each arm's own gate included; ``--method sft`` compares the runs' π^SFT, for
+changes to Phase 1). Where the base run's bench also ran the reference arm ``oracle`` (the simulator's subtask
+at every replan step), every arm and π^SFT are paired with it too. The runs must share their
 seed block and run seed, so the bench's episodes have the same seeds in every run: differences are paired
 per (task, seed), pooled over tasks (``vlasteer.stats.paired.pooled_difference``), each with its 95 %
 interval and three-valued verdict. NR is each run's π^RFT never refusing, so the gate plays no part.
@@ -41,12 +43,15 @@ def main() -> int:
     ap.add_argument(
         "--method",
         default="nr",
-        choices=("nr", "rft", "cp"),
-        help="each arm's method: nr (π^RFT never refusing, the default), rft (its threshold-0 gate) or cp",
+        choices=("nr", "rft", "cp", "sft"),
+        help="each arm's method: nr (π^RFT never refusing, the default), rft (its threshold-0 gate), cp or sft",
     )
     ap.add_argument("--json", default="", help="write the table here")
     args = ap.parse_args()
     arms = {"VLA": outcomes(args.base, "vla"), "SFT": outcomes(args.base, "sft")}
+    oracle = outcomes(args.base, "oracle")
+    if oracle:
+        arms["Oracle"] = oracle
     for spec in args.arm:
         label, _, run = spec.partition("=")
         arms[f"{args.method.upper()}[{label}]"] = outcomes(Path(run), args.method)
@@ -54,6 +59,8 @@ def main() -> int:
     rft = [k for k in arms if k.endswith("]")]
     pairs = [(r, "VLA") for r in rft] + [("SFT", "VLA")] + [(r, "SFT") for r in rft]
     pairs += [(b, a) for i, a in enumerate(rft) for b in rft[i + 1 :]]
+    if oracle:
+        pairs += [("SFT", "Oracle")] + [(r, "Oracle") for r in rft]
     out = {"arms": {k: {"n": len(v), "rate": float(np.mean(list(v.values())))} for k, v in arms.items()}}
     out["diffs"], out["per_task"] = {}, {}
     for a, b in pairs:

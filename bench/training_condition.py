@@ -11,8 +11,12 @@ Takes a finished run directory (``vlasteer demo`` or ``vlasteer pipeline``) and 
 them) that are the same for every method, so per-task differences are paired. Episodes go into the run's store under
 ``bench/training_condition/...``, so an interrupted run resumes.
 
+``oracle`` is a reference arm, not a method: the VLA told the simulator's current subtask at every replan step
+(``OracleSubtasks``), what a perfect narrator would say. SFT − oracle is how far π^SFT is from that
+(issue 14's target: within 5 pp, pooled).
+
 Reports per task and pooled: success ± s.e. per method, and the paired differences RFT − SFT, RFT − VLA,
-SFT − VLA and CP − VLA (those whose methods ran) on shared seeds, each with its s.e., its paired 95 %
+SFT − VLA, CP − VLA and SFT − oracle (those whose methods ran) on shared seeds, each with its s.e., its paired 95 %
 interval (``vlasteer.stats.paired``: normal, or the bootstrap over seeds below its small-n cut-off) and
 the three-valued verdict of "the first beats the second".
 """
@@ -35,6 +39,7 @@ from vlasteer.environment import EpisodeSpec
 from vlasteer.ledger import add_seed_block_flags
 from vlasteer.ledger import bench_ledger
 from vlasteer.ledger import record_bench
+from vlasteer.methods import NAMES
 from vlasteer.phases.evaluate import source_factory
 from vlasteer.phases.rundir import RunDir
 from vlasteer.phases.rundir import stage_seed
@@ -53,8 +58,19 @@ def rate(x: np.ndarray) -> dict[str, float]:
 
 
 # (a, b) pairs reported per row when both methods ran: issue 14's acceptance reads rft − vla (held) and
-# sft − vla (not contradicted); cp − vla is the gated policy's
-COMPARISONS = (("rft", "sft"), ("rft", "vla"), ("sft", "vla"), ("cp", "vla"))
+# sft − vla (not contradicted); cp − vla is the gated policy's; sft − oracle is π^SFT against a perfect narrator
+COMPARISONS = (("rft", "sft"), ("rft", "vla"), ("sft", "vla"), ("cp", "vla"), ("sft", "oracle"))
+REFERENCES = ("oracle",)
+"""Arms of this bench that are not methods of the pipeline (``vlasteer.methods``)."""
+
+
+def language_source(run: RunDir, method: str):
+    """The language-source factory of ``method``: the pipeline's, or the oracle's subtask schedule."""
+    if method == "oracle":
+        from vlasteer.rollouts.language_sources import OracleSubtasks
+
+        return OracleSubtasks
+    return source_factory(run, method)
 
 
 def paired(a: np.ndarray, b: np.ndarray) -> dict[str, Any]:
@@ -75,7 +91,9 @@ def main() -> int:
     ap.add_argument("--run", required=True, type=Path, help="a finished run directory")
     ap.add_argument("--rollouts", type=int, default=50, help="episodes per (method, task)")
     ap.add_argument(
-        "--methods", default="vla,sft,rft", help="comma-separated, from vla, base, sft, rft, cp, nr"
+        "--methods",
+        default="vla,sft,rft",
+        help="comma-separated, from vla, base, sft, rft, cp, nr, and the reference arm oracle",
     )
     ap.add_argument("--json", default="", help="write the table here")
     add_seed_block_flags(ap)
@@ -87,6 +105,10 @@ def main() -> int:
     cfg = replace(load_snapshot(args.run / "config.json"), run=args.run)
     run = RunDir(cfg)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    known = [m for m in (*NAMES, *REFERENCES) if m != "vla_sft"]
+    unknown = [m for m in methods if m not in known]
+    if unknown:
+        ap.error(f"unknown --methods {', '.join(unknown)}; choose from {', '.join(known)}")
     cond, first = cfg.exp.condition, stage_seed("evaluate", cfg.seed, args.seed_block) + SEED_OFFSET
     rollout = RolloutConfig(progress=False, rng_seed=cfg.seed)
     plan = [(m, t) for m in methods for t in cfg.exp.tasks]
@@ -99,7 +121,7 @@ def main() -> int:
             name=f"bench/training_condition/{models}/{m}/{t}",
             env=run.env_factory(),
             vla=run.vla_factory(),
-            source=source_factory(run, m),
+            source=language_source(run, m),
             specs=tuple(EpisodeSpec(t, cond, first + i, "nominal") for i in range(args.rollouts)),
             rollout=rollout,
             meta={"stage": "bench", "method": m},

@@ -80,3 +80,17 @@ def test_bad_configs_and_files_name_the_problem(tmp_path):
     torch.save({"format": "something/else"}, tmp_path / "foreign.pt")
     with pytest.raises(VlasteerError, match="improvement_head_ensemble/1"):
         load_head(tmp_path / "foreign.pt")
+
+
+def test_constant_targets_give_a_nan_validation_pearson_without_a_warning():
+    """Every member's validation Pearson is undefined on constant Δ̂ (a small run where every label is 0):
+    the ensemble reports NaN, as one head does, and numpy's empty-slice warning does not reach the user."""
+    import warnings
+
+    x, _ = _data(n=60)
+    head = new_head(ImprovementHeadConfig(ensemble=2, max_epochs=3, seed=0))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        result = head.fit(x, np.zeros(60, dtype=np.float32))
+    assert np.isnan(result.val_pearson)
+    assert np.isfinite(result.val_mse)

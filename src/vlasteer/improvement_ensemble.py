@@ -55,7 +55,7 @@ class EnsembleImprovementHead:
         self.result = replace(
             first,
             val_mse=float(np.mean([r.val_mse for r in results])),
-            val_pearson=float(np.nanmean([r.val_pearson for r in results])),
+            val_pearson=nanmean([r.val_pearson for r in results]),
             train_mse=float(np.mean([r.train_mse for r in results])),
         )
         return self.result
@@ -108,3 +108,10 @@ def load_head(path: str | Path) -> MLPImprovementHead | EnsembleImprovementHead:
     if payload["format"] == FORMAT:
         return EnsembleImprovementHead.from_payload(payload)
     return MLPImprovementHead.from_payload(payload)
+
+
+def nanmean(values: list[float]) -> float:
+    """The mean of the finite values, NaN when there are none (a member's validation Pearson is NaN when its
+    validation targets are constant), without numpy's empty-slice warning."""
+    finite = [v for v in values if np.isfinite(v)]
+    return float(np.mean(finite)) if finite else float("nan")

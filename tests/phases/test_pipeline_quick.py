@@ -1,8 +1,8 @@
 """End to end: ``vlasteer pipeline --preset quick`` into a temporary run directory, stopped and resumed.
 
-The run is made once per module: first with ``--stop-after sft``, then to the end, then once more. The
-tests check every stage's outputs, the threshold JSON, every experiment file, and that resuming redid
-no stage and duplicated no rollout.
+The run (``quick_run`` in tests/phases/conftest.py) is made once per session: first with ``--stop-after
+sft``, then to the end, then once more. The tests check every stage's outputs, the threshold JSON, every
+experiment file, and that resuming redid no stage and duplicated no rollout.
 """
 
 from __future__ import annotations
@@ -12,45 +12,10 @@ from pathlib import Path
 
 import pytest
 
-from vlasteer.phases.pipeline import main as pipeline_main
 from vlasteer.phases.snapshot import load_snapshot
 from vlasteer.results import load_experiments
 
 pytestmark = pytest.mark.slow
-
-
-@pytest.fixture(scope="module")
-def quick_run(tmp_path_factory: pytest.TempPathFactory) -> dict:
-    import torch
-
-    torch.set_num_threads(1)
-    run = tmp_path_factory.mktemp("quick") / "run"
-    # E5 distilled is on in the paper preset only; here it runs on quick sizes, stopped and resumed too
-    args = ["--preset", "quick", "--run", str(run), "--no-progress", "--evaluate.ablation.distilled"]
-    assert pipeline_main([*args, "--stop-after", "sft"]) == 0
-    first = json.loads((run / "stages.json").read_text())
-    keys_after_sft = _store_keys(run)
-    assert pipeline_main(args) == 0
-    full = json.loads((run / "stages.json").read_text())
-    keys_full = _store_keys(run)
-    assert pipeline_main(args) == 0  # everything finished: a no-op
-    again = json.loads((run / "stages.json").read_text())
-    return {
-        "run": run,
-        "first": first,
-        "full": full,
-        "again": again,
-        "keys_after_sft": keys_after_sft,
-        "keys_full": keys_full,
-        "keys_again": _store_keys(run),
-    }
-
-
-def _store_keys(run: Path) -> list[str]:
-    import pandas as pd
-
-    parts = list((run / "store" / "episodes").glob("*.parquet"))
-    return list(pd.concat([pd.read_parquet(p) for p in parts])["key"]) if parts else []
 
 
 def test_stop_after_runs_exactly_the_first_stages(quick_run: dict) -> None:
@@ -344,38 +309,3 @@ def test_replaying_the_run_s_own_gates_gives_its_stored_cp_and_rft_episodes(quic
         assert np.array_equal(replay(pairs, steer), stored["success"].to_numpy(dtype=float)), method
     assert any(decisions), "the gates refused every episode: the test would prove little"
     assert not all(decisions), "the gates steered every episode: the test would prove little"
-
-
-def test_gate_stability_bench_reports_the_run_s_own_gate_and_refuses_a_sealed_run(
-    quick_run: dict, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
-) -> None:
-    import importlib.util
-    import sys
-
-    bench = Path(__file__).resolve().parents[2] / "bench" / "gate_stability.py"
-    spec = importlib.util.spec_from_file_location("gate_stability", bench)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-
-    root: Path = quick_run["run"]
-    out = tmp_path / "gs.json"
-    argv = ["gate_stability.py", "--run", str(root), "--seeds", "2", "--draws", "3", "--ensemble", "2"]
-    argv += ["--ensemble-draws", "1", "--json", str(out)]
-    monkeypatch.setattr(sys, "argv", argv)
-    assert module.main() == 0
-    result = json.loads(out.read_text())
-    threshold = json.loads((root / "threshold.json").read_text())
-    assert result["shipped"]["q_hat"] == pytest.approx(float(threshold["q_hat"]))
-    assert len(result["single_head"]["outcomes"]) == 2
-    assert result["dcal_draw"]["summary"]["n"] == 3
-    assert result["ensemble"]["members"] == 2
-    assert len(result["ensemble"]["outcomes"]) == 1
-
-    sealed = tmp_path / "sealed"
-    sealed.mkdir()
-    config = json.loads((root / "config.json").read_text())
-    (sealed / "config.json").write_text(json.dumps({**config, "seed_block": "sealed", "run": str(sealed)}))
-    monkeypatch.setattr(sys, "argv", ["gate_stability.py", "--run", str(sealed)])
-    with pytest.raises(SystemExit):
-        module.main()
-    assert "sealed run" in capsys.readouterr().err

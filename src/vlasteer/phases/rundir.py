@@ -276,8 +276,10 @@ class RunDir:
 
 
 def header(index: int, stage: str, what: str, rollouts: int = 0, train_steps: int = 0) -> None:
-    """The one-line stage header with a rough ETA (rates measured on a shared 2-core CPU)."""
-    seconds = rollouts / 6.0 + train_steps * 0.7
+    """The one-line stage header with a rough ETA: 9 episodes/s and 0.25 s per LFP training step on 2 threads,
+    the rates of the fifth sealed demo run (2026-12-24, docs/pipeline.md). A busy machine is slower, and the
+    same machine ran at half that speed a week before, so the ETA is an order of magnitude, not a promise."""
+    seconds = rollouts / 9.0 + train_steps * 0.25
     eta = f"~{seconds / 60:.1f} min" if seconds >= 60 else f"~{seconds:.0f} s"
     print(f"[{index}/9] {stage}: {what} (ETA {eta} on 2 CPU cores)", file=sys.stderr, flush=True)
 

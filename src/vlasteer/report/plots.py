@@ -188,7 +188,7 @@ def plot_e4(exp: Experiment | None, out: Path) -> Path | None:
             left.plot(100 * p.fpr, 100 * p.success, "s", color=_color(p.label, 0), ms=5, mfc="none")
             label(f"{p.label} (paired episodes)", 100 * p.fpr, 100 * p.success)
     if points or curve:
-        if curve:
+        if curve and left.get_legend_handles_labels()[0]:  # reference points alone have no labelled artist
             left.legend(frameon=False, fontsize=7, loc="lower left")
         left.set_xlabel("false positive rate (%)  (harmful steering)")
         left.set_ylabel("success (%)")
