@@ -8,17 +8,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from dataclasses import field
-from typing import Any
 
 from vlasteer.errors import ConfigError
 from vlasteer.errors import check_name
 from vlasteer.methods import NAMES as METHODS
-
-
-def _positive(obj: Any, *names: str) -> None:
-    for n in names:
-        if getattr(obj, n) < 1:
-            raise ConfigError(f"{type(obj).__name__}.{n} must be >= 1, got {getattr(obj, n)}")
+from vlasteer.phases.schema_checks import positive as _positive
 
 
 @dataclass(frozen=True)
