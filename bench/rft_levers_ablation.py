@@ -60,7 +60,7 @@ def main() -> int:
     pairs = [(r, "VLA") for r in rft] + [("SFT", "VLA")] + [(r, "SFT") for r in rft]
     pairs += [(b, a) for i, a in enumerate(rft) for b in rft[i + 1 :]]
     if oracle:
-        pairs += [("SFT", "Oracle")] + [(r, "Oracle") for r in rft]
+        pairs += [("Oracle", "VLA"), ("SFT", "Oracle")] + [(r, "Oracle") for r in rft]
     out = {"arms": {k: {"n": len(v), "rate": float(np.mean(list(v.values())))} for k, v in arms.items()}}
     out["diffs"], out["per_task"] = {}, {}
     for a, b in pairs:

@@ -70,6 +70,7 @@ def test_training_condition_bench_pairs_sft_with_the_oracle_subtask_schedule(
     assert diffs["SFT[same] - SFT"]["mean"] == 0.0
     assert diffs["SFT - Oracle"]["mean"] == pytest.approx(diff["diff"])
     assert diffs["SFT - Oracle"]["n"] == 2 * len(tasks)
+    assert diffs["Oracle - VLA"]["mean"] == pytest.approx(pooled["oracle"]["rate"] - pooled["vla"]["rate"])
 
     monkeypatch.setattr(sys, "argv", ["training_condition.py", "--run", str(root), "--methods", "sft,oracel"])
     with pytest.raises(SystemExit):
