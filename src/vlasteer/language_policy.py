@@ -56,6 +56,10 @@ and a character is never more than a token, so a line this long always fits)."""
 
 IMAGE_KEYS = ("agent_image", "wrist_image")
 """The observation entries an LFP reads: (B, S, S, 3) uint8 each."""
+PREVIOUS_LINE = "previous_line"
+"""Observation key of the line the language source gave at the episode's previous replan step, (B,)
+strings ("" at the first step). ``ClosedLoopLFP`` adds it; only an LFP trained with ``sft.history`` reads it,
+and one that does takes a missing key as the first step of an episode (the gate's o_0)."""
 
 BACKENDS: dict[str, str] = {
     "builtin": "vlasteer.lfps.builtin:BuiltinLFP",
@@ -191,7 +195,8 @@ class LanguageDataset:
 
     Saved as one ``.npz`` (``save``/``load``) with arrays ``agent_image`` (N,S,S,3) uint8,
     ``wrist_image`` (N,S,S,3) uint8, ``task`` (N,) unicode and ``target`` (N,) unicode; readable
-    with ``numpy.load`` alone. ``episode`` and ``step`` (N,) int64 are optional provenance.
+    with ``numpy.load`` alone. ``episode`` and ``step`` (N,) int64 are optional provenance;
+    ``state`` (N, D) float32 is the robot's proprioceptive state at each row, for an LFP that reads it.
     """
 
     agent_image: np.ndarray
@@ -206,10 +211,21 @@ class LanguageDataset:
     """(N,) int64 episode id of each row, when known."""
     step: np.ndarray | None = None
     """(N,) int64 replan step of each row within its episode, when known."""
+    state: np.ndarray | None = None
+    """(N, D) float32 proprioceptive state of each row, when recorded (``sft.proprio`` needs it)."""
+    previous: tuple[str, ...] | None = None
+    """The line said at each row's previous replan step ("" at an episode's first), when known
+    (``sft.history`` needs it): the narrator's label there for D_exp, what the LFP said for on-policy rows."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "task", tuple(self.task))
         object.__setattr__(self, "target", tuple(self.target))
+        if self.previous is not None:
+            object.__setattr__(self, "previous", tuple(str(p) for p in self.previous))
+            if len(self.previous) != len(self.target):
+                raise VlasteerError(
+                    f"dataset has {len(self.target)} targets but {len(self.previous)} previous lines"
+                )
         agent, _wrist, _ = check_inputs(
             {"agent_image": self.agent_image, "wrist_image": self.wrist_image}, list(self.task)
         )
@@ -225,13 +241,23 @@ class LanguageDataset:
                 if value.shape != (len(agent),):
                     raise VlasteerError(f"dataset {name} must have shape ({len(agent)},), got {value.shape}")
                 object.__setattr__(self, name, value)
+        if self.state is not None:
+            state = np.asarray(self.state, dtype=np.float32)
+            if state.ndim != 2 or len(state) != len(agent):
+                raise VlasteerError(f"dataset state must have shape ({len(agent)}, D), got {state.shape}")
+            object.__setattr__(self, "state", state)
 
     def __len__(self) -> int:
         return len(self.target)
 
     def observations(self, index: Sequence[int] | np.ndarray) -> Observation:
         index = np.asarray(index, dtype=np.int64)
-        return {"agent_image": self.agent_image[index], "wrist_image": self.wrist_image[index]}
+        obs = {"agent_image": self.agent_image[index], "wrist_image": self.wrist_image[index]}
+        if self.state is not None:
+            obs["state"] = self.state[index]
+        if self.previous is not None:
+            obs[PREVIOUS_LINE] = np.array([self.previous[i] for i in index], dtype=np.str_)
+        return obs
 
     def subset(self, index: Sequence[int] | np.ndarray) -> LanguageDataset:
         index = np.asarray(index, dtype=np.int64)
@@ -242,12 +268,18 @@ class LanguageDataset:
             target=[self.target[i] for i in index],
             episode=None if self.episode is None else self.episode[index],
             step=None if self.step is None else self.step[index],
+            state=None if self.state is None else self.state[index],
+            previous=None if self.previous is None else [self.previous[i] for i in index],
         )
 
     def fingerprint(self) -> str:
         """A short hash of the rows' language and image sizes; a resumed run refuses other data."""
         h = hashlib.sha256()
         h.update(repr((self.agent_image.shape, self.wrist_image.shape)).encode())
+        if self.state is not None:  # datasets without a state keep the fingerprint they always had
+            h.update(repr(self.state.shape).encode())
+        for p in self.previous or ():
+            h.update(p.encode() + b"\2")
         for task, target in zip(self.task, self.target, strict=True):
             h.update(task.encode() + b"\0" + target.encode() + b"\1")
         return h.hexdigest()[:16]
@@ -264,8 +296,10 @@ class LanguageDataset:
                 raise VlasteerError(f"dataset row {i} lacks {sorted(missing)}")
         optional = {
             name: np.array([r[name] for r in rows]) if all(name in r for r in rows) else None
-            for name in ("episode", "step")
+            for name in ("episode", "step", "state")
         }
+        if all("previous" in r for r in rows):
+            optional["previous"] = [r["previous"] for r in rows]
         return cls(
             agent_image=np.stack([np.asarray(r["agent_image"]) for r in rows]),
             wrist_image=np.stack([np.asarray(r["wrist_image"]) for r in rows]),
@@ -278,13 +312,20 @@ class LanguageDataset:
     def concat(cls, parts: Sequence[LanguageDataset]) -> LanguageDataset:
         if not parts:
             raise VlasteerError("nothing to concatenate")
-        keep = {n: all(getattr(p, n) is not None for p in parts) for n in ("episode", "step")}
+        keep = {n: all(getattr(p, n) is not None for p in parts) for n in ("episode", "step", "state")}
+        if keep["state"] and len({p.state.shape[1] for p in parts}) > 1:
+            raise VlasteerError(
+                f"cannot concatenate datasets of state lengths {[p.state.shape[1] for p in parts]}"
+            )
         return cls(
             agent_image=np.concatenate([p.agent_image for p in parts]),
             wrist_image=np.concatenate([p.wrist_image for p in parts]),
             task=[t for p in parts for t in p.task],
             target=[t for p in parts for t in p.target],
             **{n: np.concatenate([getattr(p, n) for p in parts]) if k else None for n, k in keep.items()},
+            previous=[x for p in parts for x in p.previous]
+            if all(p.previous is not None for p in parts)
+            else None,
         )
 
     def save(self, path: str | Path) -> Path:
@@ -299,9 +340,11 @@ class LanguageDataset:
             "task": np.array(self.task, dtype=np.str_),
             "target": np.array(self.target, dtype=np.str_),
         }
-        for name in ("episode", "step"):
+        for name in ("episode", "step", "state"):
             if getattr(self, name) is not None:
                 arrays[name] = getattr(self, name)
+        if self.previous is not None:
+            arrays["previous"] = np.array(self.previous, dtype=np.str_)
         tmp = path.with_name(path.name + ".tmp.npz")
         np.savez_compressed(tmp, **arrays)
         tmp.replace(path)
@@ -327,6 +370,8 @@ class LanguageDataset:
                     target=[str(t) for t in z["target"]],
                     episode=z["episode"] if "episode" in z.files else None,
                     step=z["step"] if "step" in z.files else None,
+                    state=z["state"] if "state" in z.files else None,
+                    previous=[str(p) for p in z["previous"]] if "previous" in z.files else None,
                 )
         except (OSError, ValueError) as err:
             raise VlasteerError(f"cannot read language dataset {path}: {err}") from err

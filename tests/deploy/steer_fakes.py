@@ -31,9 +31,11 @@ class FakeLFP:
         self.hang: threading.Event | None = None
         self.generate_calls: list[int] = []
         self.feature_calls: list[int] = []
+        self.previous_seen: list[list[str]] = []  # observations["previous_line"] of each generate
 
     def generate(self, observations, tasks: Sequence[str]) -> list[str]:
         self.generate_calls.append(len(tasks))
+        self.previous_seen.append([str(x) for x in observations.get("previous_line", [])])
         if self.hang is not None:
             self.hang.wait(30.0)
         if self.latency_s:

@@ -248,6 +248,26 @@ def test_async_first_wait_waits_once_within_the_budget():
         steerer.close()
 
 
+def test_async_tells_the_lfp_the_line_it_last_published_for_the_episode():
+    lfp = FakeLFP(latency_s=0.05)
+    cfg = SteerConfig(variant="NR", mode="async", async_first="wait", budget_ms=2000)
+    steerer = Steerer(lfp, make_gate(cfg, lfp, None), cfg)
+    try:
+        assert steerer.rewrite(obs([5.0]), ["pick"]) == ["steer: pick @5"]
+        steerer.rewrite(obs([6.0]), ["pick"])
+        deadline = time.perf_counter() + 5.0
+        while len(lfp.previous_seen) < 2 and time.perf_counter() < deadline:
+            time.sleep(0.01)
+        assert lfp.previous_seen[:2] == [[""], ["steer: pick @5"]]
+        steerer.rewrite(obs([7.0]), ["place"])  # a new episode: nothing said in it yet
+        deadline = time.perf_counter() + 5.0
+        while len(lfp.previous_seen) < 3 and time.perf_counter() < deadline:
+            time.sleep(0.01)
+        assert lfp.previous_seen[2] == [""]
+    finally:
+        steerer.close()
+
+
 def test_async_rollout_completes_with_a_slow_lfp():
     env = PointReachEnv(2)
     lfp = FakeLFP(latency_s=0.1)

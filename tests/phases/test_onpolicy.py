@@ -75,6 +75,7 @@ def test_rounds_narrate_the_lfps_own_rollouts_and_a_rerun_redoes_nothing(tmp_pat
     assert f"sft/onpolicy/round2/cube_sort/viewpoint/{lfp_digest(run.checkpoint('sft_round1'))}" in jobs
     info = json.loads(run.path("datasets", "narration_round1.json").read_text())
     assert info["episodes"] == 2
+    assert 0 <= info["corrections_repeated"] <= len(r1) - len(d_nar)  # counted; the default 1 repeats none
     assert 0.0 <= info["label_accuracy"]["cube_sort"] <= 1.0
 
     # a rerun trains nothing and rolls nothing out again
@@ -109,3 +110,100 @@ def test_a_negative_round_count_is_refused() -> None:
         SFTConfig(onpolicy_rounds=-1)
     with pytest.raises(ConfigError, match="onpolicy_rollouts"):
         SFTConfig(onpolicy_rollouts=0)
+
+
+def test_with_proprio_and_history_every_row_records_what_the_lfp_reads_and_its_own_rollouts_use_it(
+    tmp_path: Path,
+) -> None:
+    """``sft.proprio`` and ``sft.history``: D_nar and each round's rows carry the simulator's state at their
+    replan step and the line of the step before (the narrator's in D_exp, π^SFT's own in a round); π^Base and
+    every π^SFT read both, and the rounds' closed-loop rollouts (which need them) run."""
+    from vlasteer.language_policy import load
+    from vlasteer.phases.narrate import collect_exp
+    from vlasteer.phases.narrate import narrate
+    from vlasteer.phases.rundir import open_run
+    from vlasteer.phases.sft import run_sft
+
+    cfg = _tiny(tmp_path / "run", rounds=1)
+    run = open_run(dataclasses.replace(cfg, sft=dataclasses.replace(cfg.sft, proprio=True, history=True)))
+    collect_exp(run)
+    narrate(run)
+    d_nar = LanguageDataset.load(run.dataset("nar"))
+    assert d_nar.state is not None
+    assert d_nar.state.shape == (len(d_nar), 6)
+    # row k is replan step `step` of its episode: its state is the stored step's, h = replan_steps apart
+    key = run.store.episodes("exp/cube_sort/viewpoint").sort_values("index").iloc[0]
+    steps = run.store.load_steps(key["key"])
+    first = d_nar.episode == d_nar.episode.min()
+    h = int(key["replan_steps"])
+    np.testing.assert_array_equal(d_nar.state[first], steps["state"][::h][d_nar.step[first]])
+    labels = list(key["subtasks"])  # the oracle narrator's labels are the simulator's subtasks
+    assert [d_nar.previous[i] for i in np.flatnonzero(first)] == [
+        labels[t - 1] if t else "" for t in d_nar.step[first]
+    ]
+    run_sft(run)
+    for name in ("base", "sft_round0", "sft"):
+        lfp = load(run.checkpoint(name), device="cpu")
+        assert (lfp.config.state_dim, lfp.config.history) == (6, True), name
+    r1 = LanguageDataset.load(run.dataset("nar_round1"))
+    assert r1.state is not None
+    assert len(r1) > len(d_nar)
+    # a round row's previous line is what π^SFT_0 said at the step before, as it reads it in closed loop
+    episode = run.store.episodes(next(j for j in set(run.store.episodes()["job"]) if "round1" in j)).iloc[0]
+    said = list(episode["prompts"])
+    rows = [i for i in range(len(d_nar), len(r1)) if r1.episode[i] == r1.episode[len(d_nar)]]
+    assert [r1.previous[i] for i in rows] == [said[r1.step[i] - 1] if r1.step[i] else "" for i in rows]
+
+
+def test_proprio_and_history_are_refused_for_qwen3vl_and_for_a_d_nar_without_them(tmp_path: Path) -> None:
+    from vlasteer.errors import VlasteerError
+    from vlasteer.phases.rundir import open_run
+    from vlasteer.phases.sft import reads_history
+    from vlasteer.phases.sft import state_dim
+
+    with pytest.raises(ConfigError, match=r"sft\.proprio is for the builtin LFP"):
+        SFTConfig(backend="qwen3vl", proprio=True)
+    with pytest.raises(ConfigError, match=r"sft\.history is for the builtin LFP"):
+        SFTConfig(backend="qwen3vl", history=True)
+    with pytest.raises(ConfigError, match=r"sft\.history_dropout"):
+        SFTConfig(history_dropout=-0.1)
+    cfg = _tiny(tmp_path / "run", rounds=0)
+    run = open_run(dataclasses.replace(cfg, sft=dataclasses.replace(cfg.sft, proprio=True)))
+    old = LanguageDataset(
+        np.zeros((2, 32, 32, 3), np.uint8), np.zeros((2, 32, 32, 3), np.uint8), ["t", "t"], ["a", "b"]
+    )
+    with pytest.raises(VlasteerError, match="rerun `vlasteer narrate`"):
+        state_dim(run, old)
+    history_run = open_run(
+        dataclasses.replace(cfg, run=tmp_path / "h", sft=dataclasses.replace(cfg.sft, history=True))
+    )
+    with pytest.raises(VlasteerError, match=r"previous line.*rerun `vlasteer narrate`"):
+        reads_history(history_run, old)
+
+
+def test_rows_the_narrator_corrects_are_repeated_and_the_rest_kept_once() -> None:
+    from vlasteer.phases.onpolicy import repeat_corrections
+
+    rows = [
+        {"target": "pick up the cube", "said": "pick up the cube"},
+        {"target": "put the cube in the basket", "said": "pick up the cube"},  # corrected
+        {"target": "pick up the cube"},  # no recorded prompt: never counted as a correction
+    ]
+    out, wrong = repeat_corrections(rows, 3)
+    assert wrong == 1
+    assert out[:3] == rows
+    assert out[3:] == [rows[1], rows[1]]
+    assert repeat_corrections(rows, 1) == (rows, 1)
+    with pytest.raises(ConfigError, match="onpolicy_error_repeat"):
+        SFTConfig(onpolicy_error_repeat=0)
+
+
+def test_the_report_notes_each_lfp_setting_beyond_the_paper_that_a_run_turned_on() -> None:
+    from vlasteer.phases.experiments.e1_success import lfp_notes
+
+    assert lfp_notes(SFTConfig()) == []
+    notes = lfp_notes(SFTConfig(proprio=True, history=True, history_dropout=0.5, onpolicy_error_repeat=3))
+    assert len(notes) == 3
+    assert all(n.startswith("Beyond the paper") for n in notes)
+    assert "50%" in notes[1]
+    assert "3 times" in notes[2]

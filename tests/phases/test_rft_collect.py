@@ -23,7 +23,12 @@ def episode(index: int, seed: int, success: bool, prompts: list[str], control_st
     return EpisodeResult(
         index, spec, "put the cubes away", success, control_steps, prompts, [1.0], [0.0], [1.0],
         replan_steps=H,
-        steps={"agent_image": agent, "wrist_image": agent + 100, "action": np.zeros((control_steps, 2))}
+        steps={
+            "agent_image": agent,
+            "wrist_image": agent + 100,
+            "state": np.arange(control_steps, dtype=np.float32)[:, None] + seed,  # (T, 1): seed + control step
+            "action": np.zeros((control_steps, 2)),
+        }
         if steps
         else None,
     )  # fmt: skip
@@ -62,6 +67,9 @@ def test_d_rft_takes_the_first_k_successes_with_steps_one_row_per_replan_step(st
         (110, 2, "m1", 1, 1),
         (110, 4, "m2", 1, 2),
     ]
+    # what sft.proprio and sft.history read: the state at o_t, and ℓ*_{t-1} ("" at the first step)
+    assert [float(r["state"][0]) for r in rows] == [101, 103, 105, 110, 112, 114]
+    assert [r["previous"] for r in rows] == ["", "l0", "l1", "", "m0", "m1"]
     assert all(r["task"] == "put the cubes away" for r in rows)  # the instruction, not the task name
     assert all((r["wrist_image"] == r["agent_image"] + 100).all() for r in rows)
     (summary,) = per_pair

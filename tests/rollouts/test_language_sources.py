@@ -7,6 +7,7 @@ import pytest
 
 from vlasteer.environment import EpisodeSpec
 from vlasteer.errors import ConfigError
+from vlasteer.language_policy import PREVIOUS_LINE
 from vlasteer.rollouts.language_sources import ClosedLoopLFP
 from vlasteer.rollouts.language_sources import LanguageSource
 from vlasteer.rollouts.language_sources import OpenLoopSequence
@@ -104,6 +105,25 @@ def test_closed_loop_lfp_is_queried_at_every_replan_step_with_the_instruction():
     assert r.prompts[0] == "up and then left (stage 0)"
     assert any("stage 1" in p for p in r.prompts)  # the LFP sees the current observation, not o_0
     assert all(ms >= 0 for ms in r.lfp_ms)
+
+
+def test_closed_loop_lfp_tells_the_lfp_its_own_previous_line_and_forgets_it_between_episodes():
+    class Recording(EchoLanguagePolicy):
+        def __init__(self):
+            super().__init__()
+            self.seen: list[list[str]] = []
+
+        def generate(self, observations, tasks):
+            self.seen.append(list(observations[PREVIOUS_LINE]))
+            return super().generate(observations, tasks)
+
+    lfp = Recording()
+    specs = [EpisodeSpec("up_then_left", seed=s) for s in range(2)]
+    first, second = run(ClosedLoopLFP(lfp), specs, b=1)  # one slot: the second episode reuses it
+    said = [*first.prompts, *second.prompts]
+    seen = [row[0] for row in lfp.seen]
+    assert seen == ["", *first.prompts[:-1], "", *second.prompts[:-1]]
+    assert len(seen) == len(said)
 
 
 def test_closed_loop_lfp_faults_are_infrastructure_errors():

@@ -37,8 +37,15 @@ def new_policy(
     device: str = "auto",
     seed: int = 0,
     vocabulary: Sequence[str] = (),
+    state_dim: int = 0,
+    history: bool = False,
+    history_dropout: float = 0.0,
 ) -> LanguagePolicy:
     """A freshly initialised LFP of ``backend``.
+
+    ``state_dim`` > 0: the built-in LFP also reads a proprioceptive state of that length
+    (``BuiltinLFPConfig.state_dim``); ``history``: it also reads the previous replan step's line
+    (``BuiltinLFPConfig.history``). Qwen3-VL reads images and the task only and refuses both.
 
     ``vocabulary``: texts whose words the untrained policy can say. The built-in LFP's output layer
     scores only tokens it was trained on or given here (``lfps/builtin.py``); Qwen3-VL's is its
@@ -48,7 +55,10 @@ def new_policy(
         from vlasteer.lfps.builtin import BuiltinLFP
         from vlasteer.lfps.builtin import BuiltinLFPConfig
 
-        lfp = BuiltinLFP(BuiltinLFPConfig(device=device, seed=seed))
+        cfg = BuiltinLFPConfig(
+            device=device, seed=seed, state_dim=state_dim, history=history, history_dropout=history_dropout
+        )
+        lfp = BuiltinLFP(cfg)
         if vocabulary:
             lfp.extend_output_vocabulary(vocabulary)
         return lfp
@@ -56,6 +66,11 @@ def new_policy(
         from vlasteer.lfps.qwen3vl import Qwen3VLLFP
         from vlasteer.lfps.qwen3vl import Qwen3VLLFPConfig
 
+        if state_dim or history:
+            raise ConfigError(
+                "the qwen3vl LFP reads images and the task only (as in the paper); set sft.proprio and "
+                "sft.history false for it"
+            )
         return Qwen3VLLFP(Qwen3VLLFPConfig(model=model, device=device, seed=seed))
     raise ConfigError(f"unknown LFP backend {backend!r}; use 'builtin' or 'qwen3vl'")
 
@@ -76,11 +91,14 @@ def train_lfp(
     device: str = "auto",
     restart: bool = False,
     progress: bool = True,
+    state_dim: int = 0,
+    history: bool = False,
+    history_dropout: float = 0.0,
 ) -> TrainSummary:
     """Train an LFP on ``dataset`` into ``out``, resuming from ``out/train_state`` when a run was cut short.
 
     ``init`` loads a saved LFP to start from (RFT from the SFT checkpoint); otherwise a fresh
-    ``backend`` policy is built. A complete ``out`` is returned as is unless ``restart``.
+    ``backend`` policy is built (reading a state of ``state_dim`` and the previous line with ``history``, see ``new_policy``). A complete ``out`` is returned as is unless ``restart``.
     """
     out = Path(out)
     if restart and out.exists():
@@ -97,7 +115,15 @@ def train_lfp(
     policy = (
         load(init, device=device)
         if init is not None
-        else new_policy(backend, model=model, device=device, seed=train.seed)
+        else new_policy(
+            backend,
+            model=model,
+            device=device,
+            seed=train.seed,
+            state_dim=state_dim,
+            history=history,
+            history_dropout=history_dropout,
+        )
     )
     summary = policy.train(dataset, train, checkpoint_dir=out / TRAIN_STATE, progress=progress)
     policy.save(out)

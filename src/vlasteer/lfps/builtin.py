@@ -41,7 +41,6 @@ the Qwen3-VL backend's last prompt token. The tokenizer is uncased, so generated
 
 from __future__ import annotations
 
-import hashlib
 import shutil
 from collections.abc import Mapping
 from collections.abc import Sequence
@@ -70,6 +69,9 @@ from vlasteer.language_policy import read_manifest
 from vlasteer.language_policy import write_manifest
 from vlasteer.lfps.builtin_decoder import Decoded
 from vlasteer.lfps.builtin_decoder import greedy
+from vlasteer.lfps.builtin_inputs import Side
+from vlasteer.lfps.builtin_inputs import row_keys
+from vlasteer.lfps.builtin_inputs import side_inputs
 from vlasteer.lfps.builtin_net import BuiltinNet
 from vlasteer.lfps.builtin_net import Prompt
 from vlasteer.lfps.wordpiece import TOKENIZER_FILE
@@ -113,6 +115,17 @@ class BuiltinLFPConfig:
     output_ids: tuple[int, ...] = ()
     """With "trained": the token ids the output layer scores, ascending, the end token among them;
     () (nothing trained yet) scores the whole vocabulary."""
+    state_dim: int = 0
+    """Length of the robot's proprioceptive state vector (``observations["state"]``, (B, state_dim)) the
+    LFP also reads, as one more prompt token; 0 (the default, as in the paper) reads images only.
+    ``sft.proprio`` sets it from D_nar's states (docs/lfp.md, "Proprioception and history")."""
+    history: bool = False
+    """The LFP also reads the line said at the episode's previous replan step (``observations["previous_line"]``,
+    "" or absent at an episode's first step) as more prompt tokens; off (the default, as in the paper)
+    it reads the current observation only. ``sft.history`` sets it (docs/lfp.md, "Proprioception and history")."""
+    history_dropout: float = 0.0
+    """In training, each row's previous line is hidden ([MASK]) with this probability, so the LFP cannot
+    learn to repeat its last line instead of reading the images; inference always sees the line."""
     seed: int = 0
     """Seeds the initial weights."""
     device: str = "cpu"
@@ -136,6 +149,10 @@ class BuiltinLFPConfig:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.d_model % self.num_heads:
             raise ConfigError(f"d_model ({self.d_model}) must be divisible by num_heads ({self.num_heads})")
+        if not 0 <= self.history_dropout < 1:
+            raise ConfigError(f"history_dropout must be in [0, 1), got {self.history_dropout}")
+        if self.state_dim < 0:
+            raise ConfigError(f"state_dim must be >= 0 (0 reads images only), got {self.state_dim}")
         if not 0 <= self.dropout < 1:
             raise ConfigError(f"dropout must be in [0, 1), got {self.dropout}")
         if self.image_size < 16:
@@ -259,6 +276,7 @@ class BuiltinLFP(TrainsWithFit):
         speed benchmark; ``margins=True`` also records each step's lead of the chosen token.
         """
         agent, wrist, tasks = check_inputs(observations, tasks)
+        side = self._side(observations, len(tasks))
         tokens: list[list[int]] = []
         lead: list[list[float]] = []
         with torch.inference_mode():
@@ -266,7 +284,7 @@ class BuiltinLFP(TrainsWithFit):
                 e = s + self.config.inference_batch_size
                 part = greedy(
                     self.net,
-                    self._shared_memory(agent[s:e], wrist[s:e], tasks[s:e]),
+                    self._shared_memory(agent[s:e], wrist[s:e], tasks[s:e], side.rows(s, e)),
                     bos_id=self.tokenizer.bos_id,
                     eos_id=self.tokenizer.eos_id,
                     banned=self._banned,
@@ -281,13 +299,14 @@ class BuiltinLFP(TrainsWithFit):
 
     def features(self, observations: Observation, tasks: Sequence[str]) -> np.ndarray:
         agent, wrist, tasks = check_inputs(observations, tasks)
+        side = self._side(observations, len(tasks))
         parts = [np.zeros((0, self.feature_dim), np.float32)]
         with torch.inference_mode():
             for s in range(0, len(tasks), self.config.inference_batch_size):
                 e = s + self.config.inference_batch_size
-                prompt = self._memory(agent[s:e], wrist[s:e], tasks[s:e])
+                prompt = self._memory(agent[s:e], wrist[s:e], tasks[s:e], side.rows(s, e))
                 if len(tasks) <= self.config.inference_batch_size:
-                    keys = _row_keys(agent, wrist, tasks)
+                    keys = row_keys(agent, wrist, tasks, side)
                     self._shared = ({k: i for i, k in enumerate(keys)}, prompt)
                 bos = torch.full((prompt.memory.shape[0], 1), self.tokenizer.bos_id, device=self._device)
                 h = self.net.decode(prompt, bos)[:, 0]
@@ -341,7 +360,11 @@ class BuiltinLFP(TrainsWithFit):
         self, observations: Observation, tasks: Sequence[str], targets: Sequence[str]
     ) -> tuple[torch.Tensor, int]:
         agent, wrist, tasks = check_inputs(observations, tasks)
-        prompt = self._memory(agent, wrist, tasks)
+        side = self._side(observations, len(tasks))
+        if side.previous is not None and self.net.training and self.config.history_dropout:
+            hide = (torch.rand(len(tasks)) < self.config.history_dropout).tolist()
+            side = Side(side.state, [None if h else x for h, x in zip(hide, side.previous, strict=True)])
+        prompt = self._memory(agent, wrist, tasks, side)
         tok = self.tokenizer
         ids = tok.encode([clean_line(t) for t in targets], self.config.max_target_tokens)
         T = max(len(x) for x in ids) + 1
@@ -380,7 +403,13 @@ class BuiltinLFP(TrainsWithFit):
             )
         return mapped
 
-    def _shared_memory(self, agent: np.ndarray, wrist: np.ndarray, tasks: list[str]) -> Prompt:
+    def _side(self, observations: Observation, n: int) -> Side:
+        """What the LFP reads besides the images and the task: the state and the previous line, where configured."""
+        return side_inputs(observations, n, state_dim=self.config.state_dim, history=self.config.history)
+
+    def _shared_memory(
+        self, agent: np.ndarray, wrist: np.ndarray, tasks: list[str], side: Side | None = None
+    ) -> Prompt:
         """The prompt ``features`` just encoded when these rows are among its rows, else a fresh encoding.
 
         A steered episode starts with the gate's ``features(o_0)`` and then ``generate(o_0)`` on the
@@ -391,12 +420,28 @@ class BuiltinLFP(TrainsWithFit):
         shared = self._shared
         if shared is not None:
             index = shared[0]
-            keys = _row_keys(agent, wrist, tasks)
+            keys = row_keys(agent, wrist, tasks, side)
             if all(k in index for k in keys):
                 return shared[1].select(torch.tensor([index[k] for k in keys], device=self._device))
-        return self._memory(agent, wrist, tasks)
+        return self._memory(agent, wrist, tasks, side)
 
-    def _memory(self, agent: np.ndarray, wrist: np.ndarray, tasks: list[str]) -> Prompt:
+    def _memory(
+        self, agent: np.ndarray, wrist: np.ndarray, tasks: list[str], side: Side | None = None
+    ) -> Prompt:
+        side = side or Side(None, None)
+        history = None
+        if side.previous is not None:
+            tok = self.tokenizer
+            said = tok.encode([clean_line(x or "") for x in side.previous], self.config.max_target_tokens)
+            # [CLS] first: an empty line is one token; a line hidden in training is [CLS] [MASK]
+            said = [
+                [tok.bos_id, tok.mask_id] if p is None else [tok.bos_id, *x]
+                for p, x in zip(side.previous, said, strict=True)
+            ]
+            ids = torch.full((len(said), max(len(x) for x in said)), self.tokenizer.pad_id, dtype=torch.long)
+            for i, x in enumerate(said):
+                ids[i, : len(x)] = torch.tensor(x, dtype=torch.long)
+            history = (ids.to(self._device), ids.eq(self.tokenizer.pad_id).to(self._device))
         ids = self.tokenizer.encode([clean_line(t) for t in tasks], self.config.max_task_tokens)
         L = max(1, max(len(x) for x in ids))
         task = torch.full((len(ids), L), self.tokenizer.pad_id, dtype=torch.long)
@@ -409,17 +454,6 @@ class BuiltinLFP(TrainsWithFit):
             torch.from_numpy(np.ascontiguousarray(wrist)).to(self._device),
             task.to(self._device),
             task_pad.to(self._device),
+            None if side.state is None else torch.from_numpy(side.state).to(self._device),
+            history,
         )
-
-
-def _row_keys(agent: np.ndarray, wrist: np.ndarray, tasks: Sequence[str]) -> list[bytes]:
-    """A digest of each row's images (shape and pixels) and task."""
-    keys = []
-    for i, task in enumerate(tasks):
-        h = hashlib.blake2b(digest_size=16)
-        for image in (agent[i], wrist[i]):
-            h.update(repr(image.shape).encode())
-            h.update(np.ascontiguousarray(image).data)
-        h.update(task.encode())
-        keys.append(h.digest())
-    return keys

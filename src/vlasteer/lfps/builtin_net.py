@@ -30,6 +30,8 @@ class NetShape(Protocol):
     encoder_layers: int
     decoder_layers: int
     copy: bool
+    state_dim: int
+    history: bool
 
 
 class ViewEncoder(nn.Module):
@@ -86,20 +88,55 @@ class BuiltinNet(nn.Module):
         self.out_ids: torch.Tensor | None = None
         """The token ids the output layer scores (ascending), or None for the whole vocabulary. Set by
         the LFP from its config; not a parameter, so the state dict is the same either way."""
+        if cfg.state_dim:
+            # the robot's proprioceptive state as one more prompt token (``BuiltinLFPConfig.state_dim``)
+            self.state = nn.Sequential(
+                nn.Linear(cfg.state_dim, d), nn.GELU(), nn.Linear(d, d), nn.LayerNorm(d)
+            )
+            self.state_segment = nn.Parameter(torch.randn(d) * 0.02)
+        if cfg.history:
+            # the line said at the previous replan step as more prompt tokens (``BuiltinLFPConfig.history``)
+            self.history_pos = nn.Parameter(torch.randn(cfg.max_target_tokens + 1, d) * 0.02)
+            self.history_segment = nn.Parameter(torch.randn(d) * 0.02)
         if cfg.copy:
             self.copy_query = nn.Linear(d, d)
             self.copy_key = nn.Linear(d, d)
             self.copy_gate = nn.Linear(2 * d, 1)
 
     def encode(
-        self, agent: torch.Tensor, wrist: torch.Tensor, task_ids: torch.Tensor, task_pad: torch.Tensor
+        self,
+        agent: torch.Tensor,
+        wrist: torch.Tensor,
+        task_ids: torch.Tensor,
+        task_pad: torch.Tensor,
+        state: torch.Tensor | None = None,
+        history: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> Prompt:
+        """The prompt [agent tokens; wrist tokens; (state token;) (previous-line tokens;) task tokens].
+
+        ``state`` (B, state_dim) float32 and ``history`` (ids (B, Lh), padding (B, Lh)) are required when the
+        network was built with them and refused otherwise."""
+        if (state is None) != (not hasattr(self, "state")):
+            raise ValueError(
+                "a state is given to a network without a state token, or missing for one with it"
+            )
+        if (history is None) != (not hasattr(self, "history_pos")):
+            raise ValueError(
+                "a previous line is given to a network without history tokens, or missing for one"
+            )
         a = self.agent(agent) + self.segment.weight[0]
         w = self.wrist(wrist) + self.segment.weight[1]
         t = self.embed(task_ids) + self.task_pos[: task_ids.shape[1]] + self.segment.weight[2]
-        x = torch.cat([a, w, t], dim=1)
-        n_img = a.shape[1] + w.shape[1]
-        pad = torch.cat([torch.zeros(a.shape[0], n_img, dtype=torch.bool, device=x.device), task_pad], 1)
+        views = [a, w] if state is None else [a, w, (self.state(state) + self.state_segment)[:, None]]
+        n_img = sum(v.shape[1] for v in views)
+        pads = [torch.zeros(a.shape[0], n_img, dtype=torch.bool, device=a.device)]
+        if history is not None:
+            ids, history_pad = history
+            views.append(self.embed(ids) + self.history_pos[: ids.shape[1]] + self.history_segment)
+            pads.append(history_pad)
+            n_img += ids.shape[1]
+        x = torch.cat([*views, t], dim=1)
+        pad = torch.cat([*pads, task_pad], 1)
         memory = self.enc_norm(self.encoder(x, src_key_padding_mask=pad))
         return Prompt(memory, pad, memory[:, n_img:], task_ids, task_pad)
 

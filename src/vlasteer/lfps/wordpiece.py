@@ -40,6 +40,7 @@ class WordPiece:
         self.pad_id = vocab["[PAD]"]
         self.bos_id = vocab["[CLS]"]
         self.eos_id = vocab["[SEP]"]
+        self.mask_id = vocab["[MASK]"]
         self.banned_ids = sorted(
             i for t, i in vocab.items() if t.startswith("[") and t.endswith("]") and i != self.eos_id
         )

@@ -101,12 +101,16 @@ def narrate(run: RunDir) -> dict:
 
 
 def narrate_jobs(
-    run: RunDir, jobs: Sequence, *, what: str, first_episode: int = 0
+    run: RunDir, jobs: Sequence, *, what: str, first_episode: int = 0, previous_from: str = "labels"
 ) -> tuple[list[dict], dict]:
     """The stored episodes of ``jobs`` (recorded with ``record_steps``), narrated by the run's narrator into
     D_nar rows (one per kept replan step, ``narrate.max_segment_frames`` per run of one label), and a summary.
 
-    ``what`` names the videos in errors; rows' ``episode`` ids start at ``first_episode``.
+    ``what`` names the videos in errors; rows' ``episode`` ids start at ``first_episode``. A row also
+    holds ``said``, the prompt the episode's language source gave at that step, where it was recorded, and
+    ``previous``, the line of the step before ("" at the first): the narrator's label there
+    (``previous_from="labels"``, D_exp, whose source is the instruction) or what the source said there
+    (``"said"``, on-policy rounds: what a closed-loop LFP reads back).
     """
     from vlasteer.narrator import NarratorEpisode
     from vlasteer.narrators import make_narrator
@@ -134,7 +138,9 @@ def narrate_jobs(
                     oracle_labels=None if labels is None else labels[:n],
                 )
             )
-            images[row["key"]] = (agent[:n], wrist[:n])
+            state = steps["state"][::h][:n] if "state" in steps else None
+            said = list(row.get("prompts") if row.get("prompts") is not None else [])
+            images[row["key"]] = (agent[:n], wrist[:n], state, said)
     if not episodes:
         raise VlasteerError(
             f"{what} has no recorded episodes to narrate; run `vlasteer narrate` after {what} rollouts"
@@ -144,7 +150,7 @@ def narrate_jobs(
     rows = []
     cap = run.config.narrate.max_segment_frames
     for n in result.narrations:
-        agent, wrist = images[n.episode_id]
+        agent, wrist, state, said = images[n.episode_id]
         for t in segment_frames(n.labels, cap):
             rows.append(
                 {
@@ -154,6 +160,9 @@ def narrate_jobs(
                     "target": n.labels[t],
                     "episode": ids[n.episode_id],
                     "step": t,
+                    **({} if state is None else {"state": state[t]}),
+                    **({"said": said[t]} if t < len(said) else {}),
+                    "previous": _previous(n.labels if previous_from == "labels" else said, t),
                 }
             )
     if not rows:
@@ -169,6 +178,11 @@ def narrate_jobs(
         "decompositions": {k: list(v) for k, v in result.decompositions.items()},
     }
     return rows, info
+
+
+def _previous(lines: Sequence[str], t: int) -> str:
+    """The line at step t - 1 ("" at the first step, or where none was recorded)."""
+    return lines[t - 1] if 0 < t <= len(lines) else ""
 
 
 def segment_frames(labels: Sequence[str], cap: int) -> list[int]:

@@ -83,7 +83,10 @@ def round_dataset(run: RunDir, r: int, previous, driver: Path):
     jobs = round_jobs(run, r, driver)
     results = run.run_jobs(jobs)
     ok = [x for rs in results for x in rs if x.ok]
-    rows, info = narrate_jobs(run, jobs, what=f"on-policy round {r}", first_episode=r * ROUND_EPISODES)
+    rows, info = narrate_jobs(
+        run, jobs, what=f"on-policy round {r}", first_episode=r * ROUND_EPISODES, previous_from="said"
+    )
+    rows, repeated = repeat_corrections(rows, run.config.sft.onpolicy_error_repeat)
     dataset = LanguageDataset.concat([previous, LanguageDataset.from_rows(rows)])
     info.update(
         round=r,
@@ -92,11 +95,19 @@ def round_dataset(run: RunDir, r: int, previous, driver: Path):
         errors=sum(len(rs) for rs in results) - len(ok),
         success_rate=float(np.mean([x.success for x in ok])) if ok else float("nan"),
         label_accuracy=label_accuracy(ok),
+        corrections_repeated=repeated,
         total_rows=len(dataset),
     )
     write_json(run.path("datasets", f"narration_round{r}.json"), info)
     dataset.save(out)
     return dataset
+
+
+def repeat_corrections(rows: list[dict], repeat: int) -> tuple[list[dict], int]:
+    """Rows where π^SFT said something other than the narrator's label (``said`` != ``target``), the steps
+    the narrator corrects, each ``repeat`` times in all (``sft.onpolicy_error_repeat``); and how many such rows."""
+    wrong = [row for row in rows if "said" in row and row["said"] != row["target"]]
+    return rows + [row for row in wrong for _ in range(repeat - 1)], len(wrong)
 
 
 def label_accuracy(results) -> dict[str, float]:

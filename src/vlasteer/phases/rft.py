@@ -161,6 +161,7 @@ def d_rft_rows(
             steps = load_steps(row["key"])
             h = max(1, int(row["replan_steps"]))
             agent, wrist = steps["agent_image"][::h], steps["wrist_image"][::h]
+            state = steps["state"][::h] if "state" in steps else None
             prompts = list(row["prompts"])
             for t in range(min(len(agent), len(prompts))):
                 rows.append(
@@ -171,6 +172,8 @@ def d_rft_rows(
                         "target": prompts[t],
                         "episode": len(per_pair) * 10_000 + k,
                         "step": t,
+                        **({} if state is None else {"state": state[t]}),
+                        "previous": prompts[t - 1] if t else "",
                     }
                 )
         per_pair.append(

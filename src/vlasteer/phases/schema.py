@@ -109,12 +109,33 @@ class SFTConfig:
         default_factory=lambda: replace(train_preset("builtin", "sft"), epochs=2, max_steps=200)
     )
     """Each round's fine-tune, from the previous round's π^SFT, on D_nar plus every round's rows."""
+    onpolicy_error_repeat: int = 1
+    """How many times each on-policy row appears whose label differs from what π^SFT said there (the
+    steps the narrator corrects); 1 is plain DAgger. A data-mix change beyond the paper (docs/lfp.md, "Proprioception and history")."""
+    proprio: bool = False
+    """builtin only: the LFP also reads the robot's proprioceptive state (the environment's
+    ``observations["state"]``, recorded with D_exp) as one more prompt token. A change beyond the paper,
+    whose LFP sees images only (docs/lfp.md, "Proprioception and history")."""
+
+    history: bool = False
+    """builtin only: the LFP also reads the line said at the previous replan step (its own, in closed loop;
+    the narrator's label there, in D_nar), as more prompt tokens. Beyond the paper (docs/lfp.md, "Proprioception and history")."""
+    history_dropout: float = 0.0
+    """With ``history``: the share of training rows whose previous line is hidden (``BuiltinLFPConfig``)."""
 
     def __post_init__(self) -> None:
         check_name("sft.backend", self.backend, ("builtin", "qwen3vl"))
+        if not 0 <= self.history_dropout < 1:
+            raise ConfigError(f"sft.history_dropout must be in [0, 1), got {self.history_dropout}")
+        for name in ("proprio", "history"):
+            if getattr(self, name) and self.backend != "builtin":
+                raise ConfigError(
+                    f"sft.{name} is for the builtin LFP; the qwen3vl LFP reads images and the task only"
+                )
         if self.onpolicy_rounds < 0:
             raise ConfigError(f"sft.onpolicy_rounds must be >= 0, got {self.onpolicy_rounds}")
         _positive(self, "onpolicy_rollouts")
+        _positive(self, "onpolicy_error_repeat")
 
 
 @dataclass(frozen=True)

@@ -23,6 +23,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+from vlasteer.errors import VlasteerError
 from vlasteer.phases.rundir import RunDir
 from vlasteer.phases.rundir import header
 from vlasteer.phases.rundir import open_run
@@ -43,11 +44,40 @@ def ensure_base(run: RunDir) -> Path:
     base = run.checkpoint("base")
     if not (base / "lfp.json").is_file():
         require(run.dataset("nar"), "narrate")
-        targets = list(load_run_dataset(run.root, "nar").target)
+        nar = load_run_dataset(run.root, "nar")
         new_policy(
-            c.sft.backend, model=c.sft.model, device=c.device, seed=c.sft.train.seed, vocabulary=targets
+            c.sft.backend,
+            model=c.sft.model,
+            device=c.device,
+            seed=c.sft.train.seed,
+            vocabulary=list(nar.target),
+            state_dim=state_dim(run, nar),
+            history=reads_history(run, nar),
+            history_dropout=c.sft.history_dropout,
         ).save(base)
     return base
+
+
+def state_dim(run: RunDir, dataset) -> int:
+    """The state length the run's LFP reads: D_nar's with ``sft.proprio``, else 0 (images only)."""
+    if not run.config.sft.proprio:
+        return 0
+    if dataset.state is None:
+        raise VlasteerError(
+            f"sft.proprio needs the robot's state in D_nar, but {run.dataset('nar')} has none (written before "
+            "datasets recorded it); delete it and rerun `vlasteer narrate`"
+        )
+    return int(dataset.state.shape[1])
+
+
+def reads_history(run: RunDir, dataset) -> bool:
+    """Whether the run's LFP reads the previous line (``sft.history``); D_nar must hold them."""
+    if run.config.sft.history and dataset.previous is None:
+        raise VlasteerError(
+            f"sft.history needs each row's previous line in D_nar, but {run.dataset('nar')} has none (written "
+            "before datasets recorded it); delete it and rerun `vlasteer narrate`"
+        )
+    return run.config.sft.history
 
 
 def run_sft(run: RunDir) -> dict:
@@ -83,6 +113,9 @@ def run_sft(run: RunDir) -> dict:
             model=c.sft.model,
             device=c.device,
             progress=c.progress,
+            state_dim=state_dim(run, dataset),
+            history=reads_history(run, dataset),
+            history_dropout=c.sft.history_dropout,
         )
 
     history = run_rounds(run, load_run_dataset(run.root, "nar"), train_round0=train_round0)

@@ -31,6 +31,7 @@ from vlasteer.environment import Observation
 from vlasteer.environment import SubtaskOracle
 from vlasteer.environment import VecEnv
 from vlasteer.errors import ConfigError
+from vlasteer.language_policy import PREVIOUS_LINE
 
 
 class LanguageSourceError(RuntimeError):
@@ -162,7 +163,9 @@ class LanguagePolicyLike(Protocol):
 class ClosedLoopLFP(_PerSlot):
     """l_t = LFP(o_t; task) at every replan step, batched over the replanning slots.
 
-    The LFP is told the episode's instruction (under its semantic perturbation) as the task.
+    The LFP is told the episode's instruction (under its semantic perturbation) as the task, and
+    ``observations["previous_line"]`` holds l_{t-1} ("" at an episode's first step), which only an LFP
+    trained with ``sft.history`` reads.
     Exceptions from the LFP and malformed output are infrastructure faults (``LanguageSourceError``).
     """
 
@@ -173,16 +176,24 @@ class ClosedLoopLFP(_PerSlot):
                 f"ClosedLoopLFP needs an object with generate(observations, tasks); got {type(policy).__name__}"
             )
         self.policy = policy
+        self._said: dict[int, str] = {}
+
+    def reset(self, env_id: int, spec: EpisodeSpec, info: EnvInfo) -> None:
+        super().reset(env_id, spec, info)
+        self._said[env_id] = ""
 
     def prompts(self, env, env_ids, obs, replan_index) -> list[str]:
         tasks = [self.instruction(i) for i in env_ids]
+        obs = {**obs, PREVIOUS_LINE: np.array([self._said.get(i, "") for i in env_ids], dtype=np.str_)}
         try:
             out = self.policy.generate(obs, tasks)
         except LanguageSourceError:
             raise
         except Exception as err:  # a remote or learned LFP failing is an infrastructure fault
             raise LanguageSourceError(f"LFP generate failed: {type(err).__name__}: {err}") from err
-        return _check_prompts(out, len(env_ids), "LFP generate")
+        out = _check_prompts(out, len(env_ids), "LFP generate")
+        self._said.update(zip(env_ids, out, strict=True))
+        return out
 
 
 Gate = Callable[[Observation, Sequence[str]], Sequence[bool]]

@@ -19,6 +19,7 @@ from vlasteer.environment import EnvInfo
 from vlasteer.environment import EpisodeSpec
 from vlasteer.errors import ConfigError
 from vlasteer.errors import check_name
+from vlasteer.language_policy import PREVIOUS_LINE
 from vlasteer.rollouts.language_sources import LanguagePolicyLike
 from vlasteer.rollouts.language_sources import LanguageSourceError
 
@@ -87,6 +88,9 @@ class AsyncLFP:
                 raise LanguageSourceError(f"async LFP generate failed: {type(err).__name__}: {err}") from err
             for k, i in enumerate(env_ids):
                 row = {key: np.array(value[k]) for key, value in obs.items()}
+                # l_{t-1} for an LFP trained with sft.history: the slot's latest published line of this episode
+                got = self._latest.get(i)
+                row[PREVIOUS_LINE] = np.array(got[2] if got is not None and got[0] == self._epoch[i] else "")
                 self._pending[i] = _Job(self._epoch[i], int(replan_index[k]), row, self.instruction(i))
             self._ensure_thread()
             self._cond.notify_all()

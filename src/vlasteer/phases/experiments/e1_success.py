@@ -78,6 +78,7 @@ def experiment_e1(
             "VLA-SFT: the built-in VLA fine-tuned by flow-matching behaviour cloning on the successful ℓ* rollouts "
             f"of D_RFT (the same episodes RFT trains on), {run.config.vla_sft.steps} steps, told the task instruction."
         )
+    notes += lfp_notes(run.config.sft)
     n_reused = {m: sum(k for key, k in reused.items() if key[0] == m) for m in methods}
     if any(n_reused.values()):
         notes.append(
@@ -108,3 +109,24 @@ def experiment_e1(
         },
         notes=tuple(notes),
     )
+
+
+def lfp_notes(sft) -> list[str]:
+    """The report's notes on the LFP settings beyond the paper that a run turned on (docs/lfp.md)."""
+    notes = []
+    if sft.proprio:
+        notes.append(
+            "Beyond the paper: the LFP also reads the robot's proprioceptive state as one prompt token "
+            '(sft.proprio; the paper\'s LFP sees images only; docs/lfp.md, "Proprioception and history").'
+        )
+    if sft.history:
+        notes.append(
+            "Beyond the paper: the LFP also reads the line it said at the previous replan step (sft.history, "
+            f'hidden in {sft.history_dropout:.0%} of training rows); docs/lfp.md, "Proprioception and history".'
+        )
+    if sft.onpolicy_error_repeat > 1:
+        notes.append(
+            f"Beyond the paper: on-policy rows where the narrator corrected π^SFT appear {sft.onpolicy_error_repeat} "
+            "times in each round's data (sft.onpolicy_error_repeat)."
+        )
+    return notes
