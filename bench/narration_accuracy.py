@@ -84,15 +84,26 @@ def main() -> None:
     args = ap.parse_args()
     ledger = bench_ledger(ap, args)
     first = block_seed(SEED0, args.seed_block)
+    rows = bench_rows(args.lfp, args.episodes, args.condition, first)
+    out = {
+        "lfp": args.lfp,
+        "condition": args.condition,
+        "seed_block": args.seed_block,
+        "first_seed": first,
+        "rows": rows,
+    }
+    if args.json:
+        write_json(args.json, out)
+    record_bench(ledger, "bench/narration_accuracy", out, seed=0)
+
+
+def bench_rows(lfp: str, episodes: int, condition: str, first: int, progress: bool = True) -> list[dict]:
+    """One row per training task: ``episodes`` closed-loop episodes of the LFP at ``lfp`` from seed ``first``."""
     torch.set_num_threads(1)
     vla = load_builtin_vla(None)
-    specs = [
-        EpisodeSpec(t, args.condition, first + i, "nominal")
-        for t in TRAIN_TASKS
-        for i in range(args.episodes)
-    ]
+    specs = [EpisodeSpec(t, condition, first + i, "nominal") for t in TRAIN_TASKS for i in range(episodes)]
     env = TabletopEnv(num_envs=min(128, len(specs)), config=TabletopConfig(image_size=vla.cfg.image_size))
-    results = run_episodes(env, vla, ClosedLoopLFP(load(args.lfp)), specs, rng_seed=0, progress=True)
+    results = run_episodes(env, vla, ClosedLoopLFP(load(lfp)), specs, rng_seed=0, progress=progress)
     rows = []
     for task in TRAIN_TASKS:
         mine = [r for r in results if r.spec.task == task and r.ok]
@@ -115,16 +126,7 @@ def main() -> None:
         )
         for c in r["confusions"]:
             print(f"    {c['count']:4d} x  subtask {c['subtask']!r}  said {c['said']!r}")
-    out = {
-        "lfp": args.lfp,
-        "condition": args.condition,
-        "seed_block": args.seed_block,
-        "first_seed": first,
-        "rows": rows,
-    }
-    if args.json:
-        write_json(args.json, out)
-    record_bench(ledger, "bench/narration_accuracy", out, seed=0)
+    return rows
 
 
 if __name__ == "__main__":

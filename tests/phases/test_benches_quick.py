@@ -105,3 +105,44 @@ def test_gate_stability_bench_reports_the_run_s_own_gate_and_refuses_a_sealed_ru
     with pytest.raises(SystemExit):
         module.main()
     assert "sealed run" in capsys.readouterr().err
+
+
+def test_lfp_seeds_bench_retrains_each_arm_per_seed_pairs_it_with_the_default_and_reuses_finished_copies(
+    quick_run: dict, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    """bench/lfp_seeds.py forks the run after exp per (arm, seed), trains π^SFT with the arm's flags and the
+    seed, benches every copy on the same closed-loop episodes and pairs each arm with the default."""
+    from vlasteer.language_policy import load
+
+    module = _bench("lfp_seeds")
+    shared = (quick_run["run"] / "stages.json").read_text()
+    out = tmp_path / "copies"
+    argv = ["--base", str(quick_run["run"]), "--out", str(out), "--seeds", "0", "--episodes", "1"]
+    argv += ["--arm", "history=--sft.history --sft.history-dropout 0.5", "--no-progress"]
+    result = module.main([*argv, "--json", str(tmp_path / "seeds.json")])
+    default, history = out / "default" / "seed0", out / "history" / "seed0"
+    assert load(default / "checkpoints" / "sft", device="cpu").config.history is False
+    assert load(history / "checkpoints" / "sft", device="cpu").config.history is True
+    assert json.loads((history / "config.json").read_text())["run"] == str(history)
+    assert set(json.loads((history / "stages.json").read_text())) == {"exp", "narrate", "sft"}
+    d = result["arms"]["history"]["minus_default"]
+    assert d["pooled"]["n"] == 7  # one episode per training task, one training seed
+    assert d["per_seed"]["0"]["mean"] == pytest.approx(d["pooled"]["mean"])
+    assert -100 <= d["pooled"]["lo"] <= d["pooled"]["mean"] <= d["pooled"]["hi"] <= 100
+    assert json.loads((tmp_path / "seeds.json").read_text())["seeds"] == [0]
+    # the shared run is untouched, and a rerun trains nothing again
+    assert (quick_run["run"] / "stages.json").read_text() == shared
+    stamp = (history / "checkpoints" / "sft" / "model.pt").stat().st_mtime_ns
+    module.main(argv)
+    assert (history / "checkpoints" / "sft" / "model.pt").stat().st_mtime_ns == stamp
+
+    with pytest.raises(SystemExit):
+        module.main([*argv[:6], "--arm", "default=--sft.history"])
+    assert "new name" in capsys.readouterr().err
+    sealed = tmp_path / "sealed"
+    sealed.mkdir()
+    config = json.loads((quick_run["run"] / "config.json").read_text())
+    (sealed / "config.json").write_text(json.dumps({**config, "seed_block": "sealed"}))
+    with pytest.raises(SystemExit):
+        module.main(["--base", str(sealed), "--out", str(out)])
+    assert "sealed run" in capsys.readouterr().err
