@@ -260,6 +260,9 @@ def test_lfp_view_maps_the_openpi_layouts():
     view = lfp_view(droid)
     assert view["wrist_image"].shape == (1, 16, 16, 3)
     assert view["state"].shape == (1, 8)
+    # a client cannot say what the LFP said last: that would move the gate's ψ at o_0
+    view = lfp_view({**droid, "previous_line": np.array("pick up the bowl")})
+    assert "previous_line" not in view
 
 
 def test_config_errors_and_factory_loading():

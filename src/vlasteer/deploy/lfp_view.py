@@ -9,6 +9,8 @@ from typing import Any
 
 import numpy as np
 
+from vlasteer.language_policy import PREVIOUS_LINE
+
 # Where each openpi embodiment puts its images and state, mapped to what the LFP reads.
 _LAYOUTS: tuple[tuple[str, str, tuple[str, ...]], ...] = (
     ("observation/image", "observation/wrist_image", ("observation/state",)),  # LIBERO
@@ -26,11 +28,13 @@ def lfp_view(request: dict[str, Any]) -> dict[str, np.ndarray]:
 
     Images arrive as the VLA sees them (openpi clients rotate LIBERO's renders before sending), so the
     LFP looks at the same picture. Known layouts (LIBERO, DROID, tabletop) are mapped to
-    ``agent_image``, ``wrist_image`` and ``state``; every array is also passed under its own name.
+    ``agent_image``, ``wrist_image`` and ``state``; every other array is also passed under its own name,
+    except ``previous_line``: what the LFP said last is the steering source's to give (``ClosedLoopLFP``), and
+    a client's array under that name would change the gate's ψ at o_0.
     """
     out: dict[str, np.ndarray] = {}
     for key, value in request.items():
-        if key != "prompt" and isinstance(value, np.ndarray):
+        if key not in ("prompt", PREVIOUS_LINE) and isinstance(value, np.ndarray):
             out[str(key)] = value[None]
     for image, wrist, state in _LAYOUTS:
         if image in request and wrist in request:
