@@ -196,7 +196,8 @@ class LanguageDataset:
     Saved as one ``.npz`` (``save``/``load``) with arrays ``agent_image`` (N,S,S,3) uint8,
     ``wrist_image`` (N,S,S,3) uint8, ``task`` (N,) unicode and ``target`` (N,) unicode; readable
     with ``numpy.load`` alone. ``episode`` and ``step`` (N,) int64 are optional provenance;
-    ``state`` (N, D) float32 is the robot's proprioceptive state at each row, for an LFP that reads it.
+    ``state`` (N, D) float32 is the robot's proprioceptive state at each row and ``previous`` (N,) unicode
+    the line said at the step before, each for an LFP that reads it (``sft.proprio``, ``sft.history``).
     """
 
     agent_image: np.ndarray

@@ -22,6 +22,7 @@ import numpy as np
 from vlasteer.config import write_json
 from vlasteer.environment import EpisodeSpec
 from vlasteer.errors import VlasteerError
+from vlasteer.errors import check_name
 from vlasteer.phases.rundir import RunDir
 from vlasteer.phases.rundir import header
 from vlasteer.phases.rundir import open_run
@@ -114,6 +115,8 @@ def narrate_jobs(
     """
     from vlasteer.narrator import NarratorEpisode
     from vlasteer.narrators import make_narrator
+
+    check_name("previous_from", previous_from, ("labels", "said"))
 
     store = run.store
     episodes, images = [], {}
