@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 import torch
@@ -103,3 +105,16 @@ def test_bad_inputs_get_clear_errors(vla: BuiltinVLA, scene) -> None:
         vla.infer(obs, prompts, noise_seeds=np.arange(3))
     with pytest.raises(VlasteerError, match="train-vla"):
         load_builtin_vla("/nonexistent/vla.pt")
+
+
+def test_read_only_frames_give_the_same_chunks_without_a_warning(vla: BuiltinVLA, scene) -> None:
+    """Frames decoded from the wire are read-only; the VLA copies them rather than warn on every call."""
+    obs, prompts = scene
+    frozen = {k: v.copy() for k, v in obs.items()}
+    for v in frozen.values():
+        v.setflags(write=False)
+    seeds = np.arange(len(prompts))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        got = vla.infer(frozen, prompts, noise_seeds=seeds)
+    np.testing.assert_array_equal(got, vla.infer(obs, prompts, noise_seeds=seeds))

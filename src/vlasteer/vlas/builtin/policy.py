@@ -121,9 +121,9 @@ class BuiltinVLA:
             for lo in range(0, b, self.max_batch):
                 hi = min(b, lo + self.max_batch)
                 cond = self.net.encode(
-                    torch.from_numpy(np.ascontiguousarray(observations["agent_image"][lo:hi])),
-                    torch.from_numpy(np.ascontiguousarray(observations["wrist_image"][lo:hi])),
-                    torch.from_numpy(np.asarray(observations["state"][lo:hi], dtype=np.float32)),
+                    _tensor(observations["agent_image"][lo:hi]),
+                    _tensor(observations["wrist_image"][lo:hi]),
+                    _tensor(np.asarray(observations["state"][lo:hi], dtype=np.float32)),
                     torch.from_numpy(text[lo:hi]),
                 )
                 chunk = self.net.sample(cond, self.noise(noise_seeds[lo:hi]))
@@ -187,3 +187,10 @@ def load_builtin_vla(
     net.load_state_dict({k: v.float() for k, v in payload["state_dict"].items()})
     info = {k: v for k, v in payload.items() if k not in ("format", "model_config", "metadata", "state_dict")}
     return BuiltinVLA(net, seed=seed, encoder=encoder, info=info)
+
+
+def _tensor(a: np.ndarray) -> torch.Tensor:
+    """A tensor over ``a``, copied when ``a`` is read-only (frames decoded from the wire are): torch cannot
+    share a read-only buffer and warns for every call."""
+    a = np.ascontiguousarray(a)
+    return torch.from_numpy(a if a.flags.writeable else a.copy())
