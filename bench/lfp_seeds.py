@@ -10,9 +10,11 @@ copy keeps the run's config and episode store, reruns narrate and the sft stage 
 flags and ``--sft.train.seed S --sft.onpolicy-train.seed S``, then runs ``bench/narration_accuracy.py``'s
 closed-loop episodes on the same seeds for every copy. ``default`` (no flags) is always an arm. Each arm is
 paired with ``default`` per (training seed, task, episode seed), pooled over all of them
-(``vlasteer.stats.paired.pooled_difference``); per-seed differences are listed too, because the
-interval treats the training seeds as fixed. Copies that finished are reused, so a rerun with one more
-seed or arm trains only what is new. A sealed run is refused: levers are chosen on the development block.
+(``vlasteer.stats.paired.pooled_difference``); that interval treats the training seeds as fixed, so the
+per-seed differences are listed too, and with two or more seeds ``over_seeds`` is Student's t interval
+over them, each training seed one replicate: the one to decide a lever by. Copies that finished are
+reused, and so is each copy's bench (``COPY/narration_bench.json``, for the same episodes and checkpoint),
+so a rerun with one more seed or arm trains and benches only what is new. A sealed run is refused: levers are chosen on the development block.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from vlasteer.config import write_json
 from vlasteer.errors import ConfigError
 from vlasteer.phases.rundir import STAGES_FILE
 from vlasteer.phases.rundir import block_seed
+from vlasteer.stats.paired import paired_difference
 from vlasteer.stats.paired import pooled_difference
 from vlasteer.stats.paired import verdict
 
@@ -79,6 +82,29 @@ def train_arm(base: Path, out: Path, flags: list[str], seed: int, progress: bool
     return out / "checkpoints" / "sft"
 
 
+BENCH_FILE = "narration_bench.json"
+
+
+def bench_copy(bench, lfp: Path, episodes: int, condition: str, first: int, progress: bool) -> list[dict]:
+    """The narration bench's rows for one copy's π^SFT, read from ``COPY/narration_bench.json`` when that
+    file was written for the same episodes and this very checkpoint (its manifest's size and mtime)."""
+    model = lfp / "lfp.json"
+    key = {
+        "episodes": episodes,
+        "condition": condition,
+        "first_seed": first,
+        "checkpoint": [model.stat().st_size, model.stat().st_mtime_ns],
+    }
+    cache = lfp.parent.parent / BENCH_FILE
+    if cache.is_file():
+        stored = json.loads(cache.read_text())
+        if stored.get("key") == key:
+            return stored["rows"]
+    rows = bench.bench_rows(str(lfp), episodes, condition, first, progress)
+    write_json(cache, {"key": key, "rows": rows})
+    return json.loads(cache.read_text())["rows"]  # as a rerun will read them
+
+
 def pair(rows: dict[tuple[str, int], list[dict]], arm: str, seeds: list[int]) -> dict:
     """``arm`` − default pooled over (training seed, task), and per training seed."""
 
@@ -92,10 +118,17 @@ def pair(rows: dict[tuple[str, int], list[dict]], arm: str, seeds: list[int]) ->
 
     pooled = pooled_difference([c for s in seeds for c in cells(s)])
     per_seed = {s: pooled_difference(cells(s)) for s in seeds}
-    return {
+    out = {
         "pooled": {**_pp(pooled), "verdict": verdict(pooled)},
         "per_seed": {str(s): {**_pp(d), "verdict": verdict(d)} for s, d in per_seed.items()},
+        "over_seeds": None,
     }
+    if len(seeds) >= 2:  # each training seed one replicate: Student's t over the per-seed differences
+        arm_means = [np.mean(np.concatenate([a for a, _ in cells(s)])) for s in seeds]
+        default_means = [np.mean(np.concatenate([b for _, b in cells(s)])) for s in seeds]
+        over = paired_difference(arm_means, default_means, method="t")
+        out["over_seeds"] = {**_pp(over), "verdict": verdict(over)}
+    return out
 
 
 def _pp(d) -> dict:
@@ -163,8 +196,8 @@ def main(argv: list[str] | None = None) -> dict:
         for seed in seeds:
             lfp = train_arm(args.base, args.out / name / f"seed{seed}", flags, seed, not args.no_progress)
             print(f"lfp-seeds: {name} seed {seed}: {lfp}")
-            rows[(name, seed)] = bench.bench_rows(
-                str(lfp), args.episodes, args.condition, first, not args.no_progress
+            rows[(name, seed)] = bench_copy(
+                bench, lfp, args.episodes, args.condition, first, not args.no_progress
             )
     out = {
         "base": str(args.base),
@@ -179,9 +212,11 @@ def main(argv: list[str] | None = None) -> dict:
             continue
         out["arms"][name]["minus_default"] = d = pair(rows, name, seeds)
         p = d["pooled"]
+        o = d["over_seeds"]
         print(
             f"{name} - {DEFAULT}: {p['mean']:+.1f} pp [{p['lo']:+.1f}, {p['hi']:+.1f}] (n={p['n']}) {p['verdict']}; "
             + ", ".join(f"seed {s} {v['mean']:+.1f}" for s, v in d["per_seed"].items())
+            + (f"; over seeds (t) [{o['lo']:+.1f}, {o['hi']:+.1f}] {o['verdict']}" if o else "")
         )
     if args.json:
         write_json(args.json, out)

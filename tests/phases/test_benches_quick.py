@@ -128,13 +128,17 @@ def test_lfp_seeds_bench_retrains_each_arm_per_seed_pairs_it_with_the_default_an
     d = result["arms"]["history"]["minus_default"]
     assert d["pooled"]["n"] == 7  # one episode per training task, one training seed
     assert d["per_seed"]["0"]["mean"] == pytest.approx(d["pooled"]["mean"])
+    assert d["over_seeds"] is None  # one training seed: no interval over seeds
     assert -100 <= d["pooled"]["lo"] <= d["pooled"]["mean"] <= d["pooled"]["hi"] <= 100
     assert json.loads((tmp_path / "seeds.json").read_text())["seeds"] == [0]
     # the shared run is untouched, and a rerun trains nothing again
     assert (quick_run["run"] / "stages.json").read_text() == shared
     stamp = (history / "checkpoints" / "sft" / "model.pt").stat().st_mtime_ns
-    module.main(argv)
+    benched = (history / "narration_bench.json").stat().st_mtime_ns
+    assert module.main(argv)["arms"] == result["arms"]  # the same table from the stored benches
     assert (history / "checkpoints" / "sft" / "model.pt").stat().st_mtime_ns == stamp
+    assert (history / "narration_bench.json").stat().st_mtime_ns == benched
+    assert module.main([*argv, "--episodes", "2"])["arms"]["history"]["minus_default"]["pooled"]["n"] == 14
 
     with pytest.raises(SystemExit):
         module.main([*argv[:6], "--arm", "default=--sft.history"])

@@ -15,6 +15,8 @@ from vlasteer.stats.paired import PairedDiff
 from vlasteer.stats.paired import align_seeds
 from vlasteer.stats.paired import paired_difference
 from vlasteer.stats.paired import pooled_difference
+from vlasteer.stats.paired import student_t_cdf
+from vlasteer.stats.paired import student_t_quantile
 from vlasteer.stats.paired import verdict
 
 Z975 = 1.959963984540054  # Φ⁻¹(0.975), from tables
@@ -202,3 +204,31 @@ def test_align_seeds_keeps_only_shared_seeds_in_order() -> None:
     assert y.tolist() == [0.0, 1.0]
     with pytest.raises(VlasteerError, match="share no seed"):
         align_seeds({1: 1.0}, {2: 0.0})
+
+
+def test_student_t_quantiles_match_the_tables_and_the_t_interval_covers_with_few_replicates() -> None:
+    """``method="t"`` is for a few replicates (training seeds): its quantiles are the textbook ones, and on
+    normal differences from 4 replicates it covers at the nominal rate, where the bootstrap runs short."""
+    table = {1: 12.7062, 2: 4.3027, 3: 3.1824, 4: 2.7764, 5: 2.5706, 10: 2.2281, 30: 2.0423}
+    for df, t in table.items():
+        assert student_t_quantile(0.975, df) == pytest.approx(t, abs=1e-4)
+        assert student_t_quantile(0.025, df) == pytest.approx(-t, abs=1e-4)
+    assert student_t_quantile(0.95, 3) == pytest.approx(2.3534, abs=1e-4)
+    assert student_t_cdf(0.0, 7) == pytest.approx(0.5)
+    r = paired_difference([3.0, 1.0, 2.0], [0.0, 0.0, 0.0], method="t")
+    assert (r.method, r.mean) == ("t", 2.0)
+    assert r.hi - r.mean == pytest.approx(4.3027 * 1.0 / math.sqrt(3), abs=1e-4)
+
+    rng = np.random.default_rng(7)
+    draws = 2000
+    t_cover = boot_cover = 0
+    for i in range(draws):
+        d = rng.normal(1.0, 2.0, 4)
+        t = paired_difference(d, np.zeros(4), method="t")
+        boot = paired_difference(d, np.zeros(4), method="bootstrap", seed=i)
+        t_cover += t.lo <= 1.0 <= t.hi
+        boot_cover += boot.lo <= 1.0 <= boot.hi
+    assert 0.93 <= t_cover / draws <= 0.97
+    assert boot_cover / draws < 0.85
+    with pytest.raises(VlasteerError, match="degree of freedom"):
+        student_t_cdf(1.0, 0)

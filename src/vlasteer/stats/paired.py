@@ -16,6 +16,11 @@ The interval of the mean difference (``paired_difference``):
   zero-width interval, whatever the truth), so below about 10 pairs no verdict says much; pool
   cells (``pooled_difference``) or run more seeds.
 
+* ``method="t"``: mean ± t · sd(d) / √n, with t Student's quantile on n − 1 degrees of freedom. Never
+  picked by ``"auto"``: it is for a few replicates whose differences are themselves means over many
+  episodes (training seeds of a model, say), so close to normal, where the bootstrap over so few
+  values runs far too narrow.
+
 ``sided`` reads ``level`` two ways. ``"two"``: [lo, hi] is the two-sided interval at ``level``,
 so each end is a one-sided bound at (1 + level)/2. ``"lower"`` / ``"upper"``: lo and hi are each a
 one-sided bound at ``level`` (P(true mean < lo) ≈ 1 − level, and likewise above hi), so [lo, hi]
@@ -61,7 +66,7 @@ from vlasteer.errors import VlasteerError
 from vlasteer.errors import check_name
 
 SIDED = ("two", "lower", "upper")
-METHODS = ("auto", "normal", "bootstrap")
+METHODS = ("auto", "normal", "bootstrap", "t")
 DIRECTIONS = ("greater", "less")
 VERDICTS = ("held", "not resolved", "contradicted")
 SMALL_N = 30
@@ -153,8 +158,8 @@ def _interval(d: np.ndarray, *, level: float, sided: str, seed: int, method: str
         method = "normal" if n >= SMALL_N else "bootstrap"
     tail = (1.0 - level) / 2.0 if sided == "two" else 1.0 - level
     mean = float(d.mean())
-    if method == "normal":
-        z = NormalDist().inv_cdf(1.0 - tail)
+    if method in ("normal", "t"):
+        z = NormalDist().inv_cdf(1.0 - tail) if method == "normal" else student_t_quantile(1.0 - tail, n - 1)
         half = z * float(d.std(ddof=1)) / math.sqrt(n)
         lo, hi = mean - half, mean + half
     else:
@@ -162,6 +167,49 @@ def _interval(d: np.ndarray, *, level: float, sided: str, seed: int, method: str
         means = d[rng.integers(0, n, size=(N_BOOT, n))].mean(axis=1)
         lo, hi = (float(v) for v in np.quantile(means, [tail, 1.0 - tail]))
     return PairedDiff(mean=mean, lo=float(lo), hi=float(hi), n=n, level=level, method=method, sided=sided)
+
+
+def student_t_cdf(x: float, df: int) -> float:
+    """P(T ≤ x) for Student's t with an integer ``df`` ≥ 1, in closed form (Abramowitz and Stegun 26.7.3-4).
+
+    Hand-written because it is all vlasteer needs of scipy, which is not a dependency."""
+    if df < 1:
+        raise VlasteerError(f"Student's t needs at least 1 degree of freedom, got {df}")
+    theta = math.atan(x / math.sqrt(df))
+    c2, s = math.cos(theta) ** 2, math.sin(theta)
+    if df % 2:  # odd: theta plus sin(theta) cos(theta) times 1 + (2/3) c2 + (2*4)/(3*5) c2^2 + ...
+        term, total = 1.0, 1.0 if df > 1 else 0.0
+        for k in range(1, (df - 1) // 2):
+            term *= c2 * (2 * k) / (2 * k + 1)
+            total += term
+        a = (theta + s * math.cos(theta) * total) * 2 / math.pi
+    else:  # even: sin(theta) times 1 + (1/2) c2 + (1*3)/(2*4) c2^2 + ...
+        term, total = 1.0, 1.0
+        for k in range(1, df // 2):
+            term *= c2 * (2 * k - 1) / (2 * k)
+            total += term
+        a = s * total
+    return 0.5 + a / 2
+
+
+def student_t_quantile(p: float, df: int) -> float:
+    """The x with P(T ≤ x) = p for Student's t on ``df`` degrees of freedom (bisection on the CDF)."""
+    if not 0.0 < p < 1.0:
+        raise VlasteerError(f"a quantile needs 0 < p < 1, got {p}")
+    lo, hi = -1.0, 1.0
+    while student_t_cdf(lo, df) > p:
+        lo *= 2
+    while student_t_cdf(hi, df) < p:
+        hi *= 2
+    for _ in range(200):
+        mid = (lo + hi) / 2
+        if student_t_cdf(mid, df) < p:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo < 1e-12 * max(1.0, abs(mid)):
+            break
+    return (lo + hi) / 2
 
 
 def align_seeds(a: Mapping[Any, float], b: Mapping[Any, float]) -> tuple[np.ndarray, np.ndarray]:

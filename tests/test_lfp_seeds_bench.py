@@ -1,0 +1,64 @@
+"""bench/lfp_seeds.py's pairing over training seeds and its per-copy bench cache (no training here)."""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+BENCH = Path(__file__).resolve().parents[1] / "bench" / "lfp_seeds.py"
+
+
+@pytest.fixture(scope="module")
+def bench():
+    spec = importlib.util.spec_from_file_location("lfp_seeds", BENCH)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def rows(successes: dict[str, list[int]]) -> list[dict]:
+    return [{"task": t, "seeds": list(range(len(s))), "successes": s} for t, s in successes.items()]
+
+
+def test_the_interval_over_seeds_is_student_t_over_the_per_seed_differences(bench):
+    """Per seed the arm gains 2, 2 and 3 episodes of 4 on one task: +25, +25 and +37.5 pp over 8 episodes."""
+    table = {}
+    for seed, gain in zip((0, 1, 2), (2, 2, 3), strict=True):
+        table[("default", seed)] = rows({"a": [0, 0, 0, 0], "b": [1, 1, 0, 0]})
+        table[("arm", seed)] = rows({"a": [1] * gain + [0] * (4 - gain), "b": [1, 1, 0, 0]})
+    d = bench.pair(table, "arm", [0, 1, 2])
+    assert [d["per_seed"][s]["mean"] for s in "012"] == pytest.approx([25.0, 25.0, 37.5])
+    over = d["over_seeds"]
+    assert over["mean"] == pytest.approx(87.5 / 3)
+    sd = float(np.std([25.0, 25.0, 37.5], ddof=1))
+    assert over["hi"] - over["mean"] == pytest.approx(4.3027 * sd / math.sqrt(3), abs=1e-2)
+    assert over["verdict"] == "held"
+    assert d["pooled"]["n"] == 24
+    assert bench.pair(table, "arm", [0])["over_seeds"] is None
+
+
+def test_a_copy_s_bench_is_reused_only_for_the_same_episodes_and_checkpoint(bench, tmp_path):
+    lfp = tmp_path / "copy" / "checkpoints" / "sft"
+    lfp.mkdir(parents=True)
+    (lfp / "lfp.json").write_text("{}")
+    calls = []
+
+    class Bench:
+        def bench_rows(self, path, episodes, condition, first, progress):
+            calls.append(episodes)
+            return [{"task": "a", "seeds": [1, 2], "successes": np.array([True, False]), "success": 0.5}]
+
+    first = bench.bench_copy(Bench(), lfp, 2, "viewpoint", 100, False)
+    assert bench.bench_copy(Bench(), lfp, 2, "viewpoint", 100, False) == first
+    assert first[0]["successes"] == [True, False]  # what a rerun reads from the file
+    bench.bench_copy(Bench(), lfp, 3, "viewpoint", 100, False)
+    assert calls == [2, 3]
+    stat = (lfp / "lfp.json").stat()
+    os.utime(lfp / "lfp.json", ns=(stat.st_atime_ns, stat.st_mtime_ns + 10**9))  # a retrained checkpoint
+    bench.bench_copy(Bench(), lfp, 3, "viewpoint", 100, False)
+    assert calls == [2, 3, 3]
