@@ -8,6 +8,7 @@ own tests drive it with the real models.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 
 import numpy as np
 import pytest
@@ -20,10 +21,12 @@ from vlasteer.language_policy import MAX_LINE_CHARS
 from vlasteer.language_policy import TRAIN_PRESETS
 from vlasteer.language_policy import LanguageDataset
 from vlasteer.language_policy import TrainConfig
+from vlasteer.language_policy import _resume_key
 from vlasteer.language_policy import check_inputs
 from vlasteer.language_policy import clean_line
 from vlasteer.language_policy import dataset_path
 from vlasteer.language_policy import fit
+from vlasteer.language_policy import learning_rate
 from vlasteer.language_policy import load
 from vlasteer.language_policy import load_run_dataset
 from vlasteer.language_policy import train_preset
@@ -211,6 +214,40 @@ def test_fit_trains_on_its_threads_restores_the_caller_s_and_resumes_across_thre
     assert summary.resumed_from == 2
     with pytest.raises(ConfigError, match="threads must be >= 1"):
         TrainConfig(threads=0)
+
+
+def test_a_cosine_schedule_decays_to_zero_and_resumes_only_at_the_same_length(tmp_path):
+    """``schedule="cosine"`` decays the learning rate from its peak (after warm-up) towards 0 at the last
+    step; a run killed mid-way resumes to the same weights, and a checkpoint is refused when the total
+    number of steps changes, because the rate at every step depends on it. Constant is unchanged."""
+    cfg = TrainConfig(learning_rate=0.1, batch_size=3, epochs=2, checkpoint_every=2, schedule="cosine")
+    rates = [learning_rate(cfg, k, 8) for k in range(8)]
+    assert rates[0] == pytest.approx(0.1)
+    assert all(a > b for a, b in itertools.pairwise(rates))
+    assert rates[4] == pytest.approx(0.05)
+    assert 0 < rates[-1] < 0.004
+    warm = dataclasses.replace(cfg, warmup_steps=2)
+    assert [learning_rate(warm, k, 10) for k in (0, 1, 2)] == pytest.approx([0.05, 0.1, 0.1])
+    assert {learning_rate(TrainConfig(learning_rate=0.1), k, 8) for k in range(8)} == {0.1}
+    # a constant run's resume key is what it was before the field existed, so its checkpoints still resume
+    assert "schedule" not in _resume_key(make_dataset(12), TrainConfig())["config"]
+
+    ds = make_dataset(12)
+    constant = LinearLFP()
+    fit(constant, ds, dataclasses.replace(cfg, schedule="constant"), progress=False)
+    ref = LinearLFP()
+    fit(ref, ds, cfg, progress=False)
+    assert not torch.equal(ref.net.weight, constant.net.weight)
+    with pytest.raises(KeyboardInterrupt):
+        fit(LinearLFP(fail_at_call=6), ds, cfg, checkpoint_dir=tmp_path, progress=False)
+    resumed = LinearLFP()
+    assert fit(resumed, ds, cfg, checkpoint_dir=tmp_path, progress=False).resumed_from == 4
+    for k, v in ref.net.state_dict().items():
+        torch.testing.assert_close(resumed.net.state_dict()[k], v, rtol=0, atol=0)
+    with pytest.raises(VlasteerError, match="fresh output directory"):
+        fit(LinearLFP(), ds, dataclasses.replace(cfg, max_steps=6), checkpoint_dir=tmp_path, progress=False)
+    with pytest.raises(ConfigError, match="schedule must be"):
+        TrainConfig(schedule="linear")
 
 
 def test_fit_refuses_to_resume_on_other_data(tmp_path):

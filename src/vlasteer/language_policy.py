@@ -411,7 +411,10 @@ class TrainConfig:
     max_grad_norm: float | None = 1.0
     """Clip the global gradient norm to this (None: no clipping; 1.0 is the transformers Trainer default)."""
     warmup_steps: int = 0
-    """Linear learning-rate warm-up steps; constant afterwards (the paper states no schedule)."""
+    """Linear learning-rate warm-up steps; then ``schedule`` (the paper states no schedule)."""
+    schedule: Literal["constant", "cosine"] = "constant"
+    """The learning rate after warm-up: constant, or a cosine from ``learning_rate`` to 0 at the last step
+    (the built-in VLA's own schedule). Beyond the paper; docs/lfp.md, "A cosine schedule"."""
     adam_betas: tuple[float, float] = (0.9, 0.999)
     """AdamW (beta1, beta2)."""
     seed: int = 0
@@ -444,6 +447,8 @@ class TrainConfig:
             raise ConfigError(f"max_grad_norm must be positive or None, got {self.max_grad_norm}")
         if self.warmup_steps < 0:
             raise ConfigError(f"warmup_steps must be >= 0, got {self.warmup_steps}")
+        if self.schedule not in ("constant", "cosine"):
+            raise ConfigError(f"schedule must be 'constant' or 'cosine', got {self.schedule!r}")
         if len(self.adam_betas) != 2 or not all(0 <= b < 1 for b in self.adam_betas):
             raise ConfigError(f"adam_betas must be two numbers in [0, 1), got {self.adam_betas}")
         if self.checkpoint_every < 1:
@@ -581,11 +586,25 @@ def _checkpoints(checkpoint_dir: Path) -> list[tuple[int, Path]]:
     return sorted(found)
 
 
+def learning_rate(config: TrainConfig, step: int, total: int) -> float:
+    """The learning rate of optimiser step ``step`` (0-based) of ``total``: warm-up, then ``config.schedule``."""
+    if config.warmup_steps and step < config.warmup_steps:
+        return config.learning_rate * (step + 1) / config.warmup_steps
+    if config.schedule == "cosine":
+        done = (step - config.warmup_steps) / max(1, total - config.warmup_steps)
+        return config.learning_rate * 0.5 * (1.0 + math.cos(math.pi * done))
+    return config.learning_rate
+
+
 def _resume_key(dataset: LanguageDataset, config: TrainConfig) -> dict[str, Any]:
     # max_steps and checkpoint cadence may change between runs; anything that changes the maths may not
     keep = {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
     for name in ("max_steps", "checkpoint_every", "keep_checkpoints", "threads"):
         keep.pop(name)
+    if config.schedule == "constant":
+        keep.pop("schedule")  # checkpoints made before the field existed still resume
+    else:  # a cosine's learning rate at step k depends on the total
+        keep["total_steps"] = config.total_steps(len(dataset))
     return {"dataset": dataset.fingerprint(), "rows": len(dataset), "config": keep}
 
 
@@ -622,11 +641,6 @@ def fit(
         weight_decay=config.weight_decay,
         betas=tuple(config.adam_betas),
     )
-
-    def lr_at(step: int) -> float:
-        if config.warmup_steps and step < config.warmup_steps:
-            return config.learning_rate * (step + 1) / config.warmup_steps
-        return config.learning_rate
 
     losses: list[float] = []
     tokens = 0
@@ -699,7 +713,7 @@ def fit(
         for step in range(start, total):
             rows = _step_rows(len(dataset), config, step)
             for group in optimizer.param_groups:
-                group["lr"] = lr_at(step)
+                group["lr"] = learning_rate(config, step, total)
             optimizer.zero_grad(set_to_none=True)
             with torch.autocast(device_type=device_type, dtype=dtype, enabled=dtype is not None):
                 loss, n_tokens = model.loss(

@@ -40,12 +40,14 @@ def new_policy(
     state_dim: int = 0,
     history: bool = False,
     history_dropout: float = 0.0,
+    augment_shift: int = 0,
 ) -> LanguagePolicy:
     """A freshly initialised LFP of ``backend``.
 
     ``state_dim`` > 0: the built-in LFP also reads a proprioceptive state of that length
     (``BuiltinLFPConfig.state_dim``); ``history``: it also reads the previous replan step's line
-    (``BuiltinLFPConfig.history``). Qwen3-VL reads images and the task only and refuses both.
+    (``BuiltinLFPConfig.history``); ``augment_shift``: it trains on randomly shifted views
+    (``BuiltinLFPConfig.augment_shift``). Qwen3-VL reads images and the task only and refuses all three.
 
     ``vocabulary``: texts whose words the untrained policy can say. The built-in LFP's output layer
     scores only tokens it was trained on or given here (``lfps/builtin.py``); Qwen3-VL's is its
@@ -56,7 +58,12 @@ def new_policy(
         from vlasteer.lfps.builtin import BuiltinLFPConfig
 
         cfg = BuiltinLFPConfig(
-            device=device, seed=seed, state_dim=state_dim, history=history, history_dropout=history_dropout
+            device=device,
+            seed=seed,
+            state_dim=state_dim,
+            history=history,
+            history_dropout=history_dropout,
+            augment_shift=augment_shift,
         )
         lfp = BuiltinLFP(cfg)
         if vocabulary:
@@ -66,10 +73,10 @@ def new_policy(
         from vlasteer.lfps.qwen3vl import Qwen3VLLFP
         from vlasteer.lfps.qwen3vl import Qwen3VLLFPConfig
 
-        if state_dim or history:
+        if state_dim or history or augment_shift:
             raise ConfigError(
                 "the qwen3vl LFP reads images and the task only (as in the paper); set sft.proprio and "
-                "sft.history false for it"
+                "sft.history false and sft.augment_shift 0 for it"
             )
         return Qwen3VLLFP(Qwen3VLLFPConfig(model=model, device=device, seed=seed))
     raise ConfigError(f"unknown LFP backend {backend!r}; use 'builtin' or 'qwen3vl'")
@@ -94,6 +101,7 @@ def train_lfp(
     state_dim: int = 0,
     history: bool = False,
     history_dropout: float = 0.0,
+    augment_shift: int = 0,
 ) -> TrainSummary:
     """Train an LFP on ``dataset`` into ``out``, resuming from ``out/train_state`` when a run was cut short.
 
@@ -123,6 +131,7 @@ def train_lfp(
             state_dim=state_dim,
             history=history,
             history_dropout=history_dropout,
+            augment_shift=augment_shift,
         )
     )
     summary = policy.train(dataset, train, checkpoint_dir=out / TRAIN_STATE, progress=progress)

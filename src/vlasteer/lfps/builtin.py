@@ -126,6 +126,10 @@ class BuiltinLFPConfig:
     history_dropout: float = 0.0
     """In training, each row's previous line is hidden ([MASK]) with this probability, so the LFP cannot
     learn to repeat its last line instead of reading the images; inference always sees the line."""
+    augment_shift: int = 0
+    """In training, each view is shifted by up to this many pixels in x and y (edge pixels repeated), a
+    random shift per row (DrQ's augmentation); 0 (the default, as in the paper) trains on the frames as
+    recorded. Inference never shifts. ``sft.augment_shift`` sets it (docs/lfp.md, "Random shifts")."""
     seed: int = 0
     """Seeds the initial weights."""
     device: str = "cpu"
@@ -153,6 +157,10 @@ class BuiltinLFPConfig:
             raise ConfigError(f"history_dropout must be in [0, 1), got {self.history_dropout}")
         if self.state_dim < 0:
             raise ConfigError(f"state_dim must be >= 0 (0 reads images only), got {self.state_dim}")
+        if not 0 <= self.augment_shift <= self.image_size // 4:
+            raise ConfigError(
+                f"augment_shift must be in [0, image_size / 4 = {self.image_size // 4}] pixels, got {self.augment_shift}"
+            )
         if not 0 <= self.dropout < 1:
             raise ConfigError(f"dropout must be in [0, 1), got {self.dropout}")
         if self.image_size < 16:

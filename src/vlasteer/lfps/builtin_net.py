@@ -32,14 +32,16 @@ class NetShape(Protocol):
     copy: bool
     state_dim: int
     history: bool
+    augment_shift: int
 
 
 class ViewEncoder(nn.Module):
     """(B, S, S, 3) uint8 -> (B, 16, d): a strided CNN pooled to a 4 x 4 grid of tokens."""
 
-    def __init__(self, d: int, image_size: int) -> None:
+    def __init__(self, d: int, image_size: int, augment_shift: int = 0) -> None:
         super().__init__()
         self.image_size = image_size
+        self.augment_shift = augment_shift
         self.net = nn.Sequential(
             nn.Conv2d(3, 32, 5, stride=2, padding=2),
             nn.GELU(),
@@ -59,16 +61,30 @@ class ViewEncoder(nn.Module):
             x = F.interpolate(
                 x, size=(self.image_size,) * 2, mode="bilinear", antialias=True, align_corners=False
             )
+        if self.training and self.augment_shift:
+            x = random_shift(x, self.augment_shift)
         tokens = self.net(x).flatten(2).transpose(1, 2)  # (B, 16, d)
         return self.norm(tokens + self.pos)
+
+
+def random_shift(x: torch.Tensor, pad: int) -> torch.Tensor:
+    """(B, C, H, W) -> the same size, each row moved by its own random integer offset in [-pad, pad]
+    along both axes, edge pixels repeated into the gap (DrQ, Kostrikov et al. 2020). Draws from torch's
+    global generator, which the training loop seeds and checkpoints."""
+    B, _, H, W = x.shape
+    padded = F.pad(x, (pad, pad, pad, pad), mode="replicate")
+    dy, dx = torch.randint(0, 2 * pad + 1, (2, B)).tolist()
+    return torch.stack(
+        [padded[i, :, y : y + H, z : z + W] for i, (y, z) in enumerate(zip(dy, dx, strict=True))]
+    )
 
 
 class BuiltinNet(nn.Module):
     def __init__(self, cfg: NetShape, vocab_size: int) -> None:
         super().__init__()
         d = cfg.d_model
-        self.agent = ViewEncoder(d, cfg.image_size)
-        self.wrist = ViewEncoder(d, cfg.image_size)
+        self.agent = ViewEncoder(d, cfg.image_size, cfg.augment_shift)
+        self.wrist = ViewEncoder(d, cfg.image_size, cfg.augment_shift)
         self.embed = nn.Embedding(vocab_size, d)
         nn.init.normal_(self.embed.weight, std=0.02)
         self.task_pos = nn.Parameter(torch.randn(cfg.max_task_tokens, d) * 0.02)

@@ -122,12 +122,17 @@ class SFTConfig:
     the narrator's label there, in D_nar), as more prompt tokens. Beyond the paper (docs/lfp.md, "Proprioception and history")."""
     history_dropout: float = 0.0
     """With ``history``: the share of training rows whose previous line is hidden (``BuiltinLFPConfig``)."""
+    augment_shift: int = 0
+    """builtin only: π^SFT trains on views shifted at random by up to this many pixels
+    (``BuiltinLFPConfig.augment_shift``). Beyond the paper (docs/lfp.md, "Random shifts")."""
 
     def __post_init__(self) -> None:
         check_name("sft.backend", self.backend, ("builtin", "qwen3vl"))
         if not 0 <= self.history_dropout < 1:
             raise ConfigError(f"sft.history_dropout must be in [0, 1), got {self.history_dropout}")
-        for name in ("proprio", "history"):
+        if self.augment_shift < 0:
+            raise ConfigError(f"sft.augment_shift must be >= 0 pixels, got {self.augment_shift}")
+        for name in ("proprio", "history", "augment_shift"):
             if getattr(self, name) and self.backend != "builtin":
                 raise ConfigError(
                     f"sft.{name} is for the builtin LFP; the qwen3vl LFP reads images and the task only"

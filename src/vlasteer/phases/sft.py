@@ -54,6 +54,7 @@ def ensure_base(run: RunDir) -> Path:
             state_dim=state_dim(run, nar),
             history=reads_history(run, nar),
             history_dropout=c.sft.history_dropout,
+            augment_shift=c.sft.augment_shift,
         ).save(base)
     return base
 
@@ -116,6 +117,7 @@ def run_sft(run: RunDir) -> dict:
             state_dim=state_dim(run, dataset),
             history=reads_history(run, dataset),
             history_dropout=c.sft.history_dropout,
+            augment_shift=c.sft.augment_shift,
         )
 
     history = run_rounds(run, load_run_dataset(run.root, "nar"), train_round0=train_round0)

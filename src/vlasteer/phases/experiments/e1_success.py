@@ -129,4 +129,14 @@ def lfp_notes(sft) -> list[str]:
             f"Beyond the paper: on-policy rows where the narrator corrected π^SFT appear {sft.onpolicy_error_repeat} "
             "times in each round's data (sft.onpolicy_error_repeat)."
         )
+    if sft.augment_shift:
+        notes.append(
+            f"Beyond the paper: the LFP trains on views shifted at random by up to {sft.augment_shift} pixels "
+            '(sft.augment_shift; docs/lfp.md, "Random shifts").'
+        )
+    if sft.train.schedule != "constant" or sft.onpolicy_train.schedule != "constant":
+        notes.append(
+            f"Beyond the paper: the LFP's learning rate follows a {sft.train.schedule} schedule in SFT and a "
+            f'{sft.onpolicy_train.schedule} one in the on-policy rounds (docs/lfp.md, "A cosine schedule").'
+        )
     return notes
