@@ -414,7 +414,7 @@ class TrainConfig:
     """Linear learning-rate warm-up steps; then ``schedule`` (the paper states no schedule)."""
     schedule: Literal["constant", "cosine"] = "constant"
     """The learning rate after warm-up: constant, or a cosine from ``learning_rate`` to 0 at the last step
-    (the built-in VLA's own schedule). Beyond the paper; docs/lfp.md, "A cosine schedule"."""
+    (the built-in VLA's own schedule). Beyond the paper; docs/lfp.md, "Random shifts and a cosine schedule"."""
     adam_betas: tuple[float, float] = (0.9, 0.999)
     """AdamW (beta1, beta2)."""
     seed: int = 0

@@ -129,7 +129,7 @@ class BuiltinLFPConfig:
     augment_shift: int = 0
     """In training, each view is shifted by up to this many pixels in x and y (edge pixels repeated), a
     random shift per row (DrQ's augmentation); 0 (the default, as in the paper) trains on the frames as
-    recorded. Inference never shifts. ``sft.augment_shift`` sets it (docs/lfp.md, "Random shifts")."""
+    recorded. Inference never shifts. ``sft.augment_shift`` sets it (docs/lfp.md, "Random shifts and a cosine schedule")."""
     seed: int = 0
     """Seeds the initial weights."""
     device: str = "cpu"

@@ -124,7 +124,7 @@ class SFTConfig:
     """With ``history``: the share of training rows whose previous line is hidden (``BuiltinLFPConfig``)."""
     augment_shift: int = 0
     """builtin only: π^SFT trains on views shifted at random by up to this many pixels
-    (``BuiltinLFPConfig.augment_shift``). Beyond the paper (docs/lfp.md, "Random shifts")."""
+    (``BuiltinLFPConfig.augment_shift``). Beyond the paper (docs/lfp.md, "Random shifts and a cosine schedule")."""
 
     def __post_init__(self) -> None:
         check_name("sft.backend", self.backend, ("builtin", "qwen3vl"))

@@ -132,11 +132,11 @@ def lfp_notes(sft) -> list[str]:
     if sft.augment_shift:
         notes.append(
             f"Beyond the paper: the LFP trains on views shifted at random by up to {sft.augment_shift} pixels "
-            '(sft.augment_shift; docs/lfp.md, "Random shifts").'
+            '(sft.augment_shift; docs/lfp.md, "Random shifts and a cosine schedule").'
         )
     if sft.train.schedule != "constant" or sft.onpolicy_train.schedule != "constant":
         notes.append(
             f"Beyond the paper: the LFP's learning rate follows a {sft.train.schedule} schedule in SFT and a "
-            f'{sft.onpolicy_train.schedule} one in the on-policy rounds (docs/lfp.md, "A cosine schedule").'
+            f'{sft.onpolicy_train.schedule} one in the on-policy rounds (docs/lfp.md, "Random shifts and a cosine schedule").'
         )
     return notes
