@@ -250,6 +250,52 @@ def test_a_cosine_schedule_decays_to_zero_and_resumes_only_at_the_same_length(tm
         TrainConfig(schedule="linear")
 
 
+def test_a_weight_average_ends_training_at_the_moving_average_and_resumes_to_it(tmp_path):
+    """``weight_average=d`` leaves the model at the exponential moving average of its weights after each
+    step (decay min(d, (1 + t) / (10 + t)) at update t), computed here by hand from runs of 0..n steps;
+    a run killed mid-way resumes to the same average, and off, the resume key is what it was before."""
+    ds = make_dataset(12)
+    cfg = TrainConfig(learning_rate=0.2, batch_size=3, epochs=2, checkpoint_every=2)
+    n = cfg.total_steps(len(ds))
+    trajectory = []
+    for k in range(n + 1):  # a constant rate's first k steps do not depend on the total
+        model = LinearLFP()
+        if k:
+            fit(model, ds, dataclasses.replace(cfg, max_steps=k), progress=False)
+        trajectory.append({name: t.detach().clone() for name, t in model.net.named_parameters()})
+    decay = 0.5
+    expected = dict(trajectory[0])
+    for t in range(1, n + 1):
+        d = min(decay, (1 + t) / (10 + t))
+        expected = {name: d * expected[name] + (1 - d) * trajectory[t][name] for name in expected}
+    averaged = dataclasses.replace(cfg, weight_average=decay)
+    ref = LinearLFP()
+    fit(ref, ds, averaged, progress=False)
+    for name, tensor in ref.net.named_parameters():
+        torch.testing.assert_close(tensor.detach(), expected[name], rtol=1e-6, atol=1e-7)
+        assert not torch.allclose(tensor.detach(), trajectory[n][name])  # not the last step's weights
+
+    with pytest.raises(KeyboardInterrupt):
+        fit(LinearLFP(fail_at_call=4), ds, averaged, checkpoint_dir=tmp_path / "a", progress=False)
+    resumed = LinearLFP()
+    assert fit(resumed, ds, averaged, checkpoint_dir=tmp_path / "a", progress=False).resumed_from == 2
+    for k, v in ref.net.state_dict().items():
+        torch.testing.assert_close(resumed.net.state_dict()[k], v, rtol=0, atol=0)
+    again = LinearLFP()  # a finished run, started again, ends at the same average, not its raw weights
+    assert fit(again, ds, averaged, checkpoint_dir=tmp_path / "a", progress=False).resumed_from == n
+    for k, v in ref.net.state_dict().items():
+        torch.testing.assert_close(again.net.state_dict()[k], v, rtol=0, atol=0)
+
+    assert "weight_average" not in _resume_key(ds, cfg)["config"]
+    fit(LinearLFP(), ds, dataclasses.replace(cfg, max_steps=2), checkpoint_dir=tmp_path / "b", progress=False)
+    with pytest.raises(VlasteerError, match="fresh output directory"):
+        fit(LinearLFP(), ds, averaged, checkpoint_dir=tmp_path / "b", progress=False)
+    with pytest.raises(ConfigError, match="weight_average must be in"):
+        TrainConfig(weight_average=1.0)
+    with pytest.raises(ConfigError, match="weight_average must be in"):
+        TrainConfig(weight_average=-0.1)
+
+
 def test_fit_refuses_to_resume_on_other_data(tmp_path):
     cfg = TrainConfig(learning_rate=0.05, batch_size=4, max_steps=1)
     fit(LinearLFP(), make_dataset(12, seed=0), cfg, checkpoint_dir=tmp_path, progress=False)

@@ -46,6 +46,7 @@ from vlasteer.environment import Observation
 from vlasteer.errors import ConfigError
 from vlasteer.errors import VlasteerError
 from vlasteer.errors import check_name
+from vlasteer.weight_average import WeightAverage
 
 MANIFEST = "lfp.json"
 """Every saved LFP directory holds this file: ``{"backend": NAME, ...}``; ``load`` dispatches on it."""
@@ -423,6 +424,9 @@ class TrainConfig:
     """Write a resumable checkpoint every this many steps (and always at the end)."""
     keep_checkpoints: int = 2
     """How many step checkpoints to keep; older ones are deleted."""
+    weight_average: float = 0.0
+    """Decay of an exponential moving average of the trained weights, which the model takes at the end
+    (0: off, the default). Beyond the paper; docs/lfp.md, "Weight averaging"."""
     threads: int = 1
     """torch CPU threads while training (restored afterwards). Weights are reproducible for a fixed count,
     and differ in the last bits between counts; 2 trains the built-in LFP about 1.5× as fast on a quiet
@@ -447,6 +451,10 @@ class TrainConfig:
             raise ConfigError(f"max_grad_norm must be positive or None, got {self.max_grad_norm}")
         if self.warmup_steps < 0:
             raise ConfigError(f"warmup_steps must be >= 0, got {self.warmup_steps}")
+        if not 0 <= self.weight_average < 1:
+            raise ConfigError(
+                f"weight_average must be in [0, 1) (0 turns it off; 0.99 is a typical decay), got {self.weight_average}"
+            )
         if self.schedule not in ("constant", "cosine"):
             raise ConfigError(f"schedule must be 'constant' or 'cosine', got {self.schedule!r}")
         if len(self.adam_betas) != 2 or not all(0 <= b < 1 for b in self.adam_betas):
@@ -605,6 +613,8 @@ def _resume_key(dataset: LanguageDataset, config: TrainConfig) -> dict[str, Any]
         keep.pop("schedule")  # checkpoints made before the field existed still resume
     else:  # a cosine's learning rate at step k depends on the total
         keep["total_steps"] = config.total_steps(len(dataset))
+    if not config.weight_average:
+        keep.pop("weight_average")  # the same
     return {"dataset": dataset.fingerprint(), "rows": len(dataset), "config": keep}
 
 
@@ -642,6 +652,7 @@ def fit(
         betas=tuple(config.adam_betas),
     )
 
+    average = WeightAverage(params, config.weight_average) if config.weight_average else None
     losses: list[float] = []
     tokens = 0
     start = 0
@@ -668,6 +679,8 @@ def fit(
             rng_state = torch.load(path / "rng.pt", weights_only=True)
             if (path / "cuda_rng.pt").is_file() and torch.cuda.is_available():
                 torch.cuda.set_rng_state_all(torch.load(path / "cuda_rng.pt", weights_only=True))
+            if average is not None:
+                average.load(path)
             start, losses, tokens = step, list(state["losses"]), int(state["target_tokens"])
     if start == 0:
         torch.manual_seed(config.seed)
@@ -685,6 +698,8 @@ def fit(
         torch.save(torch.get_rng_state(), tmp / "rng.pt")
         if torch.device(model.device).type == "cuda":  # dropout on a GPU draws from the CUDA generator
             torch.save(torch.cuda.get_rng_state_all(), tmp / "cuda_rng.pt")
+        if average is not None:
+            average.save(tmp)
         (tmp / "state.json").write_text(
             json.dumps(
                 {
@@ -729,6 +744,8 @@ def fit(
             if config.max_grad_norm is not None:
                 torch.nn.utils.clip_grad_norm_(params, config.max_grad_norm)
             optimizer.step()
+            if average is not None:
+                average.update()
             losses.append(float(loss.detach()))
             tokens += int(n_tokens)
             bar.update(1)
@@ -736,6 +753,8 @@ def fit(
             done = step + 1
             if ckpt_root is not None and (done % config.checkpoint_every == 0 or done == total):
                 save_checkpoint(done)
+        if average is not None:  # checkpoints hold the raw weights and the average; the model ends averaged
+            average.apply()
     finally:
         torch.set_num_threads(threads)
         bar.close()

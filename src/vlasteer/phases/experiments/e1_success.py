@@ -139,4 +139,10 @@ def lfp_notes(sft) -> list[str]:
             f"Beyond the paper: the LFP's learning rate follows a {sft.train.schedule} schedule in SFT and a "
             f'{sft.onpolicy_train.schedule} one in the on-policy rounds (docs/lfp.md, "Random shifts and a cosine schedule").'
         )
+    if sft.train.weight_average or sft.onpolicy_train.weight_average:
+        notes.append(
+            "Beyond the paper: the LFP ends each training run at a moving average of its weights (decay "
+            f"{sft.train.weight_average:g} in SFT, {sft.onpolicy_train.weight_average:g} in the on-policy rounds; "
+            '0 is off; docs/lfp.md, "Weight averaging").'
+        )
     return notes
