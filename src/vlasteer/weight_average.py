@@ -52,10 +52,9 @@ class WeightAverage:
 
         self.updates += 1
         d = decay_at(self.decay, self.updates)
-        with torch.no_grad():
-            live = [p.detach() for p in self.params]
-            torch._foreach_mul_(self.shadow, d)
-            torch._foreach_add_(self.shadow, live, alpha=1.0 - d)
+        with torch.no_grad():  # shadow <- d * shadow + (1 - d) * weights
+            for s, p in zip(self.shadow, self.params, strict=True):
+                s.lerp_(p.detach(), 1.0 - d)
 
     def apply(self) -> None:
         """Give the model the averaged values."""
