@@ -105,11 +105,12 @@ def _demo() -> PipelineConfig:
         # results are the same on every executor (tests/rollouts/test_executor.py)
         executor="process" if usable_cores() >= 2 else "inprocess",
         exp=ExpConfig(rollouts=16),
-        # two on-policy narration rounds: π^SFT's closed-loop label accuracy on CubeSort 0.47 -> 0.77 after one
-        # (docs/lfp.md, "On-policy narration")
+        # three on-policy narration rounds: π^SFT's closed-loop label accuracy on CubeSort 0.47 -> 0.77 after one
+        # (docs/lfp.md, "On-policy narration"); a third round over a second gained +3.6 pp [+1.0, +6.3] over six
+        # training seeds on the development block, for +34 s (docs/lfp.md, "The LFP levers over training seeds")
         sft=SFTConfig(
             train=replace(train_preset("builtin", "sft"), max_steps=250, threads=threads),
-            onpolicy_rounds=2,
+            onpolicy_rounds=3,
             onpolicy_train=replace(SFTConfig().onpolicy_train, threads=threads),
         ),
         # π^SFT closed loop is an arm of the search, and RFT distils only contexts whose Δ̂(ℓ*) has a positive
