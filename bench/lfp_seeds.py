@@ -9,7 +9,8 @@ arm cannot tell them apart. This bench forks ``--base`` after its exp stage once
 copy keeps the run's config and episode store, reruns narrate and the sft stage with the arm's pipeline
 flags and ``--sft.train.seed S --sft.onpolicy-train.seed S``, then runs ``bench/narration_accuracy.py``'s
 closed-loop episodes on the same seeds for every copy. ``default`` (no flags) is always an arm. Each arm is
-paired with ``default`` per (training seed, task, episode seed), pooled over all of them
+paired with ``--reference`` (``default`` unless named: e.g. the arm a preset change just adopted) per
+(training seed, task, episode seed), pooled over all of them
 (``vlasteer.stats.paired.pooled_difference``); that interval treats the training seeds as fixed, so the
 per-seed differences are listed too, and with two or more seeds ``over_seeds`` is Student's t interval
 over them, each training seed one replicate: the one to decide a lever by. Copies that finished are
@@ -105,14 +106,16 @@ def bench_copy(bench, lfp: Path, episodes: int, condition: str, first: int, prog
     return json.loads(cache.read_text())["rows"]  # as a rerun will read them
 
 
-def pair(rows: dict[tuple[str, int], list[dict]], arm: str, seeds: list[int]) -> dict:
-    """``arm`` − default pooled over (training seed, task), and per training seed."""
+def pair(
+    rows: dict[tuple[str, int], list[dict]], arm: str, seeds: list[int], reference: str = DEFAULT
+) -> dict:
+    """``arm`` − ``reference`` pooled over (training seed, task), and per training seed."""
 
     def cells(seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
         out = []
-        for a, b in zip(rows[(arm, seed)], rows[(DEFAULT, seed)], strict=True):
+        for a, b in zip(rows[(arm, seed)], rows[(reference, seed)], strict=True):
             if a["task"] != b["task"] or a["seeds"] != b["seeds"]:
-                raise ConfigError(f"{arm} and {DEFAULT} were benched on different episodes ({a['task']})")
+                raise ConfigError(f"{arm} and {reference} were benched on different episodes ({a['task']})")
             out.append((np.array(a["successes"], float), np.array(b["successes"], float)))
         return out
 
@@ -167,6 +170,9 @@ def main(argv: list[str] | None = None) -> dict:
     )
     ap.add_argument("--out", type=Path, required=True, help="where the (arm, seed) copies go: OUT/ARM/seedS")
     ap.add_argument("--arm", action="append", default=[], help="NAME='pipeline flags' (repeatable)")
+    ap.add_argument(
+        "--reference", default=DEFAULT, help=f"the arm every other arm is paired with (default {DEFAULT!r})"
+    )
     ap.add_argument("--seeds", default="0,1", help="comma-separated training seeds (default 0,1)")
     ap.add_argument("--episodes", type=int, default=50, help="closed-loop episodes per task and copy")
     ap.add_argument(
@@ -184,6 +190,8 @@ def main(argv: list[str] | None = None) -> dict:
         ap.error(str(err))
     if not seeds or args.episodes < 1:
         ap.error("give at least one --seeds entry and --episodes >= 1")
+    if args.reference not in arms:
+        ap.error(f"--reference {args.reference!r} is not an arm; arms: {', '.join(arms)}")
     block = json.loads((args.base / "config.json").read_text()).get("seed_block", "evaluation")
     if block == "sealed":
         ap.error(
@@ -205,16 +213,18 @@ def main(argv: list[str] | None = None) -> dict:
         "first_seed": first,
         "episodes": args.episodes,
         "seeds": seeds,
+        "reference": args.reference,
         "arms": {name: {"flags": flags, "tasks": summary(rows, name, seeds)} for name, flags in arms.items()},
     }
     for name in arms:
-        if name == DEFAULT:
+        if name == args.reference:
             continue
-        out["arms"][name]["minus_default"] = d = pair(rows, name, seeds)
+        key = "minus_default" if args.reference == DEFAULT else f"minus_{args.reference}"
+        out["arms"][name][key] = d = pair(rows, name, seeds, args.reference)
         p = d["pooled"]
         o = d["over_seeds"]
         print(
-            f"{name} - {DEFAULT}: {p['mean']:+.1f} pp [{p['lo']:+.1f}, {p['hi']:+.1f}] (n={p['n']}) {p['verdict']}; "
+            f"{name} - {args.reference}: {p['mean']:+.1f} pp [{p['lo']:+.1f}, {p['hi']:+.1f}] (n={p['n']}) {p['verdict']}; "
             + ", ".join(f"seed {s} {v['mean']:+.1f}" for s, v in d["per_seed"].items())
             + (f"; over seeds (t) [{o['lo']:+.1f}, {o['hi']:+.1f}] {o['verdict']}" if o else "")
         )

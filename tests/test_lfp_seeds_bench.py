@@ -62,3 +62,26 @@ def test_a_copy_s_bench_is_reused_only_for_the_same_episodes_and_checkpoint(benc
     os.utime(lfp / "lfp.json", ns=(stat.st_atime_ns, stat.st_mtime_ns + 10**9))  # a retrained checkpoint
     bench.bench_copy(Bench(), lfp, 3, "viewpoint", 100, False)
     assert calls == [2, 3, 3]
+
+
+def test_arms_pair_with_the_named_reference_and_an_unknown_one_is_refused(bench, tmp_path, capsys):
+    """``--reference r3``: each arm minus r3 on the same episodes; the default is then one more arm."""
+    table = {}
+    for seed in (0, 1):
+        table[("default", seed)] = rows({"a": [0, 0, 0, 0]})
+        table[("r3", seed)] = rows({"a": [1, 1, 0, 0]})
+        table[("r4", seed)] = rows({"a": [1, 1, 1, 0]})
+    d = bench.pair(table, "r4", [0, 1], reference="r3")
+    assert d["pooled"]["mean"] == pytest.approx(25.0)
+    assert bench.pair(table, "default", [0, 1], reference="r3")["pooled"]["mean"] == pytest.approx(-50.0)
+    table[("r3", 1)] = [{"task": "a", "seeds": [9, 9, 9, 9], "successes": [1, 1, 0, 0]}]
+    with pytest.raises(Exception, match="r4 and r3 were benched on different episodes"):
+        bench.pair(table, "r4", [0, 1], reference="r3")
+    base = tmp_path / "base"
+    base.mkdir()
+    (base / "config.json").write_text('{"seed_block": "development"}')
+    with pytest.raises(SystemExit):
+        bench.main(
+            ["--base", str(base), "--out", str(tmp_path / "o"), "--arm", "r3=--x", "--reference", "r9"]
+        )
+    assert "--reference 'r9' is not an arm; arms: default, r3" in capsys.readouterr().err
