@@ -27,8 +27,8 @@ from vlasteer.config import write_json
 from vlasteer.language_policy import PREVIOUS_LINE
 from vlasteer.language_policy import LanguageDataset
 from vlasteer.language_policy import load
+from vlasteer.phases.onpolicy import ROUND_EPISODES
 
-ROUND_EPISODES = 1_000_000  # phases/onpolicy.ROUND_EPISODES, repeated so the bench reads old runs too
 BATCH = 256
 
 
