@@ -219,8 +219,7 @@ def main(argv: list[str] | None = None) -> dict:
     for name in arms:
         if name == args.reference:
             continue
-        key = "minus_default" if args.reference == DEFAULT else f"minus_{args.reference}"
-        out["arms"][name][key] = d = pair(rows, name, seeds, args.reference)
+        out["arms"][name][f"minus_{args.reference}"] = d = pair(rows, name, seeds, args.reference)
         p = d["pooled"]
         o = d["over_seeds"]
         print(
