@@ -2,23 +2,15 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 from vlasteer.language_policy import LanguageDataset
 
-BENCH = Path(__file__).resolve().parents[1] / "bench" / "narration_fit.py"
-
 
 @pytest.fixture(scope="module")
-def bench():
-    spec = importlib.util.spec_from_file_location("narration_fit", BENCH)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def bench(load_bench):
+    return load_bench("narration_fit")
 
 
 def dataset(tasks, targets, episodes) -> LanguageDataset:
