@@ -24,26 +24,10 @@ from pathlib import Path
 import numpy as np
 
 from vlasteer.config import write_json
-from vlasteer.language_policy import PREVIOUS_LINE
 from vlasteer.language_policy import LanguageDataset
 from vlasteer.language_policy import load
 from vlasteer.phases.onpolicy import ROUND_EPISODES
-
-BATCH = 256
-
-
-def said(lfp, data: LanguageDataset) -> np.ndarray:
-    """The LFP's greedy line for every row of ``data``, in row order."""
-    lines: list[str] = []
-    for i in range(0, len(data), BATCH):
-        rows = slice(i, i + BATCH)
-        obs = {"agent_image": data.agent_image[rows], "wrist_image": data.wrist_image[rows]}
-        if data.state is not None:
-            obs["state"] = data.state[rows]
-        if data.previous is not None:  # an LFP trained with sft.history reads what was said the step before
-            obs[PREVIOUS_LINE] = np.asarray(data.previous[rows], dtype=object)
-        lines += lfp.generate(obs, list(data.task[rows]))
-    return np.asarray(lines, dtype=object)
+from vlasteer.phases.row_fit import said
 
 
 def fit_table(lines: np.ndarray, data: LanguageDataset, top: int = 2) -> list[dict]:

@@ -54,14 +54,6 @@ def test_accuracy_is_split_by_task_and_by_the_round_a_row_came_from(bench):
     }
 
 
-def test_rows_are_decoded_in_batches_and_in_order(bench, monkeypatch):
-    monkeypatch.setattr(bench, "BATCH", 2)
-    data = dataset(["t"] * 5, ["x"] * 5, range(5))
-    lfp = RowLFP(["x", "y", "x", "y", "x"])
-    assert list(bench.said(lfp, data)) == ["x", "y", "x", "y", "x"]
-    assert lfp.batches == [2, 2, 1]
-
-
 def test_the_default_dataset_is_the_last_round_and_a_missing_one_is_named(bench, tmp_path, capsys):
     (tmp_path / "datasets").mkdir()
     assert bench.last_dataset(tmp_path) == "nar"

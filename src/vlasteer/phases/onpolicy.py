@@ -42,8 +42,10 @@ ROUND_EPISODES = 1_000_000
 
 
 def round_checkpoint(run: RunDir, r: int) -> Path:
-    """Where round r's LFP goes: ``checkpoints/sft`` for the last round, ``checkpoints/sft_round{r}`` before."""
-    return run.checkpoint("sft") if r == run.config.sft.onpolicy_rounds else run.checkpoint(f"sft_round{r}")
+    """Where round r's LFP goes: ``checkpoints/sft`` for the last round, ``checkpoints/sft_round{r}`` before
+    (and for the last round too with ``sft.fit_target``, whose rule then decides what ``sft`` is)."""
+    last = r == run.config.sft.onpolicy_rounds and not run.config.sft.fit_target
+    return run.checkpoint("sft") if last else run.checkpoint(f"sft_round{r}")
 
 
 def round_jobs(run: RunDir, r: int, driver: Path) -> list:
@@ -142,4 +144,10 @@ def run_rounds(run: RunDir, dataset, *, train_round0) -> list[dict]:
         rounds.append(
             {"round": r, "rows": len(dataset), "steps": summary.steps, "final_loss": summary.final_loss}
         )
+    if c.sft.fit_target:
+        from vlasteer.phases.row_fit import fit_last_round
+
+        fit = fit_last_round(run, dataset, round_checkpoint(run, c.sft.onpolicy_rounds))
+        rounds[-1]["fit"] = fit
+        rounds[-1]["steps"] += (len(fit) - 1) * (c.sft.onpolicy_train.max_steps or 0)
     return rounds

@@ -125,6 +125,12 @@ class SFTConfig:
     augment_shift: int = 0
     """builtin only: π^SFT trains on views shifted at random by up to this many pixels
     (``BuiltinLFPConfig.augment_shift``). Beyond the paper (docs/lfp.md, "Random shifts and a cosine schedule")."""
+    fit_target: float = 0.0
+    """After the last round: while some task's open-loop fit on that round's training rows (greedy line ==
+    label) is below this, fine-tune again with ``onpolicy_train`` (``phases/row_fit.py``). 0: off. Beyond
+    the paper (docs/lfp.md, "The LFP levers over training seeds")."""
+    fit_chunks: int = 2
+    """With ``fit_target``: at most this many extra fine-tunes."""
 
     def __post_init__(self) -> None:
         check_name("sft.backend", self.backend, ("builtin", "qwen3vl"))
@@ -141,6 +147,10 @@ class SFTConfig:
             raise ConfigError(f"sft.onpolicy_rounds must be >= 0, got {self.onpolicy_rounds}")
         _positive(self, "onpolicy_rollouts")
         _positive(self, "onpolicy_error_repeat")
+        if not 0 <= self.fit_target <= 1:
+            raise ConfigError(f"sft.fit_target is a share of rows in [0, 1] (0: off), got {self.fit_target}")
+        if self.fit_chunks < 0:
+            raise ConfigError(f"sft.fit_chunks must be >= 0, got {self.fit_chunks}")
 
 
 @dataclass(frozen=True)
