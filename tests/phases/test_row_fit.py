@@ -149,3 +149,13 @@ def test_in_the_sft_stage_the_rule_decides_which_lfp_is_checkpoints_sft(
     model = (run.checkpoint("sft") / "model.pt").read_bytes()
     assert model == (run.checkpoint(kept) / "model.pt").read_bytes()
     assert run.stages()["sft"]["rounds"][-1]["fit"] == fit
+
+
+def test_the_report_says_when_the_rule_was_on() -> None:
+    from vlasteer.phases.experiments.e1_success import lfp_notes
+
+    assert lfp_notes(SFTConfig()) == []
+    (note,) = lfp_notes(SFTConfig(fit_target=0.9, fit_chunks=2))
+    assert "Beyond the paper" in note
+    assert "sft.fit_target" in note
+    assert "90%" in note

@@ -129,6 +129,12 @@ def lfp_notes(sft) -> list[str]:
             f"Beyond the paper: on-policy rows where the narrator corrected π^SFT appear {sft.onpolicy_error_repeat} "
             "times in each round's data (sft.onpolicy_error_repeat)."
         )
+    if sft.fit_target:
+        notes.append(
+            f"Beyond the paper: after the last round π^SFT is fine-tuned again (at most {sft.fit_chunks} times) while "
+            f"some task fits below {sft.fit_target:.0%} of its own training rows (sft.fit_target; "
+            'docs/lfp.md, "The LFP levers over training seeds").'
+        )
     if sft.augment_shift:
         notes.append(
             f"Beyond the paper: the LFP trains on views shifted at random by up to {sft.augment_shift} pixels "
