@@ -16,6 +16,7 @@ have shipped without the rule. Beyond the paper, off by default.
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 from collections.abc import Callable
@@ -67,8 +68,6 @@ def fit_until(
     ``train_more(init, out)`` into ``chunk(k)`` and measure that. The last one measured is copied to
     ``final`` (through a temporary folder, so a cut copy is redone), and the history written to ``record``.
     Rerun after it finished, nothing is measured or trained again."""
-    import json
-
     from vlasteer.lfps import is_complete
 
     if record.is_file() and is_complete(final):
