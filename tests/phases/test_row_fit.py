@@ -63,9 +63,12 @@ def run_fit(tmp_path: Path, start: float, gains: list[float], *, target=0.9, chu
         measured.append(lfp.name)
         return {"mug": float((lfp / "fit").read_text()), "cube": 1.0}
 
-    def train_more(init: Path, out: Path) -> None:
+    def train_more(init: Path, out: Path) -> None:  # like train_lfp: a complete ``out`` is returned as is
+        if out.exists():
+            return
         trained.append((init.name, out.name))
-        checkpoint(out, float((init / "fit").read_text()) + gains[len(trained) - 1])
+        k = int(out.name.removeprefix("sft_fit"))
+        checkpoint(out, float((init / "fit").read_text()) + gains[k - 1])
 
     history = row_fit.fit_until(
         checkpoint(tmp_path / "sft_round3", start)
@@ -99,6 +102,15 @@ def test_it_trains_on_until_every_task_fits_and_no_further(tmp_path: Path) -> No
     # rerun: nothing is measured or trained again
     again, measured, retrained = run_fit(tmp_path, 0.7, [0.1, 0.15, 0.5])
     assert (again, measured, retrained) == (history, [], [])
+
+
+def test_a_rerun_with_a_higher_target_decides_again(tmp_path: Path) -> None:
+    run_fit(tmp_path, 0.7, [0.25, 0.04], target=0.9)
+    assert json.loads((tmp_path / "sft_fit.json").read_text())["kept"] == "sft_fit1"
+    history, _, trained = run_fit(tmp_path, 0.7, [0.25, 0.04], target=0.97)
+    assert [round(h["min"], 2) for h in history] == [0.7, 0.95, 0.99]
+    assert trained == [("sft_fit1", "sft_fit2")]  # sft_fit1 was written already: train_lfp would reuse it
+    assert json.loads((tmp_path / "sft_fit.json").read_text())["kept"] == "sft_fit2"
 
 
 def test_it_stops_after_fit_chunks_fine_tunes_even_below_the_target(tmp_path: Path) -> None:

@@ -67,11 +67,14 @@ def fit_until(
     """Measure ``start``; while a task fits below ``target`` and fewer than ``chunks`` fine-tunes ran,
     ``train_more(init, out)`` into ``chunk(k)`` and measure that. The last one measured is copied to
     ``final`` (through a temporary folder, so a cut copy is redone), and the history written to ``record``.
-    Rerun after it finished, nothing is measured or trained again."""
+    Rerun after it finished with the same ``target`` and ``chunks``, nothing is measured or trained again
+    (fine-tunes already written are reused either way)."""
     from vlasteer.lfps import is_complete
 
     if record.is_file() and is_complete(final):
-        return json.loads(record.read_text())["history"]
+        done = json.loads(record.read_text())
+        if (done["target"], done["chunks"]) == (target, chunks):
+            return done["history"]
     current, history = start, []
     for k in range(chunks + 1):
         fit = measure(current)
