@@ -16,20 +16,7 @@ def bench(load_bench):
 def dataset(tasks, targets, episodes) -> LanguageDataset:
     n = len(tasks)
     images = np.zeros((n, 8, 8, 3), np.uint8)
-    images[:, 0, 0, 0] = np.arange(n)  # the fake LFP reads its row number from the image
     return LanguageDataset(images, images.copy(), tasks, targets, episode=np.asarray(episodes, np.int64))
-
-
-class RowLFP:
-    """Says the lines of ``lines`` by row number; records each batch's size."""
-
-    def __init__(self, lines):
-        self.lines = lines
-        self.batches = []
-
-    def generate(self, observations, tasks):
-        self.batches.append(len(tasks))
-        return [self.lines[int(i)] for i in observations["agent_image"][:, 0, 0, 0]]
 
 
 def test_accuracy_is_split_by_task_and_by_the_round_a_row_came_from(bench):
@@ -38,8 +25,8 @@ def test_accuracy_is_split_by_task_and_by_the_round_a_row_came_from(bench):
         ["pick up the chips", "pick up the chips", "pick up the mug", "pick up the chips", "a", "b"],
         [0, 1, 1_000_000, 2_000_003, 5, 1_000_001],
     )
-    lfp = RowLFP(["pick up the mug", "pick up the chips", "pick up the mug", "pick up the mug", "a", "b"])
-    rows = {r["task"]: r for r in bench.fit_table(bench.said(lfp, data), data)}
+    said = ["pick up the mug", "pick up the chips", "pick up the mug", "pick up the mug", "a", "b"]
+    rows = {r["task"]: r for r in bench.fit_table(np.asarray(said, dtype=object), data)}
     assert rows["mug"]["accuracy"] == pytest.approx(0.5)
     assert rows["mug"]["by_round"] == {"0": 0.5, "1": 1.0, "2": 0.0}
     assert rows["mug"]["confusions"] == [
