@@ -128,7 +128,7 @@ class SFTConfig:
     fit_target: float = 0.0
     """After the last round: while some task's open-loop fit on that round's training rows (greedy line ==
     label) is below this, fine-tune again with ``onpolicy_train`` (``phases/row_fit.py``). 0: off. Beyond
-    the paper (docs/lfp.md, "The LFP levers over training seeds")."""
+    the paper (docs/lfp.md, "Train on until the rows fit")."""
     fit_chunks: int = 2
     """With ``fit_target``: at most this many extra fine-tunes."""
 

@@ -133,7 +133,7 @@ def lfp_notes(sft) -> list[str]:
         notes.append(
             f"Beyond the paper: after the last round π^SFT is fine-tuned again (at most {sft.fit_chunks} times) while "
             f"some task fits below {sft.fit_target:.0%} of its own training rows (sft.fit_target; "
-            'docs/lfp.md, "The LFP levers over training seeds").'
+            'docs/lfp.md, "Train on until the rows fit").'
         )
     if sft.augment_shift:
         notes.append(
