@@ -107,6 +107,32 @@ def test_a_dying_worker_is_retried_then_reported_as_errors(tmp_path, reference):
     assert len(store.episodes()) == 0  # not done: a rerun tries them again
 
 
+_UNGUARDED = """
+import functools
+from vlasteer.rollouts.executor import Job, ProcessPoolExecutor
+from vlasteer.rollouts.language_sources import TaskInstruction
+from vlasteer.testing.fakes import PointReachEnv, PromptedPointVLA, point_specs
+job = Job("base", functools.partial(PointReachEnv, 2), PromptedPointVLA, TaskInstruction, point_specs(2))
+with ProcessPoolExecutor(max_workers=1, max_job_attempts=2) as ex:
+    print(ex.map([job]))
+"""
+
+
+@pytest.mark.slow
+def test_workers_that_cannot_start_are_named_as_a_set_up_fault_not_recorded_as_episodes(tmp_path):
+    """A driver script without a ``__main__`` guard: every spawned worker dies re-importing it."""
+    script = tmp_path / "driver.py"
+    script.write_text(_UNGUARDED)
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    done = subprocess.run(
+        [sys.executable, str(script)], capture_output=True, text=True, timeout=120, env=env, cwd=tmp_path
+    )
+    assert done.returncode != 0
+    assert "no rollout worker process ever started: 2 pools" in done.stderr
+    assert 'if __name__ == "__main__":' in done.stderr
+    assert "EpisodeResult" not in done.stdout  # nothing was recorded as an episode
+
+
 def test_run_jobs_with_a_store_resumes_without_duplicates(tmp_path, reference):
     store = EpisodeStore(tmp_path / "s")
     first = run_jobs(InProcessExecutor(), [jobs()[0]], store=store, shard_size=4, progress=False)

@@ -176,6 +176,7 @@ class ProcessPoolExecutor:
         self.workers = max_workers
         self.max_job_attempts = max_job_attempts
         self._pool = None
+        self._started = None  # workers that got as far as their initializer, over every pool so far
 
     def _get_pool(self):
         import concurrent.futures
@@ -183,8 +184,11 @@ class ProcessPoolExecutor:
 
         if self._pool is None:
             # spawn, not fork: torch and threads do not survive a fork
+            ctx = multiprocessing.get_context("spawn")
+            if self._started is None:
+                self._started = ctx.Value("i", 0)
             self._pool = concurrent.futures.ProcessPoolExecutor(
-                self.max_workers, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_init
+                self.max_workers, mp_context=ctx, initializer=_worker_init, initargs=(self._started,)
             )
         return self._pool
 
@@ -208,6 +212,8 @@ class ProcessPoolExecutor:
                         tries[i] += 1
                         if tries[i] < self.max_job_attempts:
                             pending[self._get_pool().submit(_run_indexed, i, jobs[i])] = i
+                        elif self._started is not None and self._started.value == 0:
+                            raise VlasteerError(_no_worker_started(tries[i])) from err
                         else:
                             yield i, failed_results(jobs[i], f"worker process died: {err}", tries[i])
                         continue
@@ -231,11 +237,25 @@ class ProcessPoolExecutor:
         self.shutdown()
 
 
-def _worker_init() -> None:
+def _no_worker_started(attempts: int) -> str:
+    return (
+        f"no rollout worker process ever started: {attempts} pools of spawned workers died before any "
+        "worker reached its first job, so this is a set-up fault, not a crash in a job. The usual cause is "
+        "a script that starts vlasteer at its top level: spawned workers re-import the main module, so put "
+        'its entry point under `if __name__ == "__main__":`. The workers\' own traceback is printed above; '
+        "or run the pipeline with `--executor inprocess`."
+    )
+
+
+def _worker_init(started=None) -> None:
     # Workers share the machine's cores: one BLAS/torch thread each. Set before torch is imported (by a
     # VLA factory), which reads it then; importing torch here would slow every worker's start.
     import os
     import sys
+
+    if started is not None:  # lets the driver tell workers that cannot start from ones that die in a job
+        with started.get_lock():
+            started.value += 1
 
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     os.environ.setdefault("MKL_NUM_THREADS", "1")
