@@ -387,7 +387,7 @@ def unit_cpu_seconds(jobs, workers: int) -> list[float]:
     """
     from vlasteer.rollouts.executor import InProcessExecutor
     from vlasteer.rollouts.executor import run_job
-    from vlasteer.rollouts.executor import run_jobs
+    from vlasteer.rollouts.packing import run_jobs
 
     class Timed(InProcessExecutor):
         def __init__(self) -> None:
@@ -410,7 +410,7 @@ def executor_scaling(cfg: BenchConfig) -> dict[str, Any]:
     import tempfile
 
     from vlasteer.rollouts.executor import make_executor
-    from vlasteer.rollouts.executor import run_jobs
+    from vlasteer.rollouts.packing import run_jobs
     from vlasteer.rollouts.rollout import RolloutConfig
 
     with tempfile.TemporaryDirectory() as tmp:

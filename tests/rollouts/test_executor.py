@@ -18,12 +18,12 @@ from vlasteer.rollouts.executor import InProcessExecutor
 from vlasteer.rollouts.executor import Job
 from vlasteer.rollouts.executor import ProcessPoolExecutor
 from vlasteer.rollouts.executor import make_executor
-from vlasteer.rollouts.executor import run_jobs
-from vlasteer.rollouts.executor import shard
-from vlasteer.rollouts.executor import split_units
-from vlasteer.rollouts.executor import unit_count
 from vlasteer.rollouts.language_sources import OracleSubtasks
 from vlasteer.rollouts.language_sources import TaskInstruction
+from vlasteer.rollouts.packing import run_jobs
+from vlasteer.rollouts.packing import shard
+from vlasteer.rollouts.packing import split_units
+from vlasteer.rollouts.packing import unit_count
 from vlasteer.rollouts.store import EpisodeStore
 from vlasteer.testing.fakes import DyingEnvFactory
 from vlasteer.testing.fakes import PointReachEnv

@@ -268,7 +268,7 @@ class RunDir:
 
     def run_jobs(self, jobs: Sequence[Any]) -> list[list[Any]]:
         """Run jobs through the configured executor, skipping and recording episodes in the store."""
-        from vlasteer.rollouts.executor import run_jobs
+        from vlasteer.rollouts.packing import run_jobs
 
         if not jobs:
             return []
