@@ -53,7 +53,7 @@ class BenchConfig:
 
 def collect(tasks, seeds, conditions, h: int):
     """Oracle-narrated rows of every (task, seed) in each condition -> (dataset, task name per row)."""
-    from vlasteer.language_policy import LanguageDataset
+    from vlasteer.language_dataset import LanguageDataset
 
     if isinstance(conditions, str):
         conditions = (conditions,)
@@ -86,7 +86,7 @@ def _collect(tasks, seeds, condition: str, h: int):
             rows["name"] += [specs[i].task for i in ids]
         env.step(expert.act(env))
         t += 1
-    from vlasteer.language_policy import LanguageDataset
+    from vlasteer.language_dataset import LanguageDataset
 
     ds = LanguageDataset(
         np.concatenate(rows["agent_image"]), np.concatenate(rows["wrist_image"]), rows["task"], rows["target"]
@@ -113,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(cfg.threads)
     from vlasteer.envs.tabletop.tasks import TRAIN_TASKS
-    from vlasteer.language_policy import TRAIN_PRESETS
+    from vlasteer.lfp_training import TRAIN_PRESETS
     from vlasteer.lfps.builtin import BuiltinLFP
     from vlasteer.lfps.builtin import BuiltinLFPConfig
 

@@ -82,7 +82,7 @@ def timed_pair(calls: dict[str, Any], repeats: int) -> dict[str, float]:
 
 
 def observations(cfg: BenchConfig):
-    from vlasteer.language_policy import LanguageDataset
+    from vlasteer.language_dataset import LanguageDataset
 
     if cfg.run is not None:
         return LanguageDataset.load(cfg.run / "datasets" / "D_nar.npz")
@@ -93,8 +93,8 @@ def observations(cfg: BenchConfig):
 
 
 def builtin_lfps(cfg: BenchConfig, rows) -> dict[str, Any]:
-    from vlasteer.language_policy import TRAIN_PRESETS
     from vlasteer.language_policy import load
+    from vlasteer.lfp_training import TRAIN_PRESETS
     from vlasteer.lfps.builtin import BuiltinLFP
 
     if cfg.run is not None:

@@ -19,8 +19,8 @@ from dataclasses import replace
 from pathlib import Path
 
 from vlasteer.config import write_json
-from vlasteer.language_policy import load_run_dataset
-from vlasteer.language_policy import train_preset
+from vlasteer.language_dataset import load_run_dataset
+from vlasteer.lfp_training import train_preset
 from vlasteer.lfps import train_lfp
 
 

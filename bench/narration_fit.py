@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from vlasteer.config import write_json
-from vlasteer.language_policy import LanguageDataset
+from vlasteer.language_dataset import LanguageDataset
 from vlasteer.language_policy import load
 from vlasteer.phases.onpolicy import ROUND_EPISODES
 from vlasteer.phases.row_fit import said

@@ -17,19 +17,19 @@ import torch
 from vlasteer.errors import ConfigError
 from vlasteer.errors import UnknownNameError
 from vlasteer.errors import VlasteerError
+from vlasteer.language_dataset import LanguageDataset
+from vlasteer.language_dataset import dataset_path
+from vlasteer.language_dataset import load_run_dataset
 from vlasteer.language_policy import MAX_LINE_CHARS
-from vlasteer.language_policy import TRAIN_PRESETS
-from vlasteer.language_policy import LanguageDataset
-from vlasteer.language_policy import TrainConfig
-from vlasteer.language_policy import _resume_key
 from vlasteer.language_policy import check_inputs
 from vlasteer.language_policy import clean_line
-from vlasteer.language_policy import dataset_path
-from vlasteer.language_policy import fit
-from vlasteer.language_policy import learning_rate
 from vlasteer.language_policy import load
-from vlasteer.language_policy import load_run_dataset
-from vlasteer.language_policy import train_preset
+from vlasteer.lfp_training import TRAIN_PRESETS
+from vlasteer.lfp_training import TrainConfig
+from vlasteer.lfp_training import _resume_key
+from vlasteer.lfp_training import fit
+from vlasteer.lfp_training import learning_rate
+from vlasteer.lfp_training import train_preset
 
 
 def make_dataset(n: int = 12, size: int = 16, seed: int = 0) -> LanguageDataset:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from vlasteer.language_policy import LanguageDataset
+from vlasteer.language_dataset import LanguageDataset
 
 
 @pytest.fixture(scope="module")

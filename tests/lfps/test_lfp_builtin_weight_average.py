@@ -12,8 +12,8 @@ from test_lfp_builtin import SMALL  # the narrow model of the contract tests
 from test_lfp_builtin import cue_dataset
 
 from vlasteer.config import parse
-from vlasteer.language_policy import TrainConfig
 from vlasteer.language_policy import load
+from vlasteer.lfp_training import TrainConfig
 from vlasteer.lfps.builtin import BuiltinLFP
 from vlasteer.phases.experiments.e1_success import lfp_notes
 from vlasteer.phases.schema import PipelineConfig

@@ -15,10 +15,10 @@ import pytest
 
 from vlasteer.errors import ConfigError
 from vlasteer.errors import VlasteerError
-from vlasteer.language_policy import LanguageDataset
+from vlasteer.language_dataset import LanguageDataset
 from vlasteer.language_policy import LanguagePolicy
-from vlasteer.language_policy import TrainConfig
 from vlasteer.language_policy import load
+from vlasteer.lfp_training import TrainConfig
 
 pytest.importorskip("peft")
 pytest.importorskip("transformers")

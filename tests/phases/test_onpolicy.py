@@ -11,7 +11,7 @@ import pytest
 
 from vlasteer.envs.tabletop import get_task
 from vlasteer.errors import ConfigError
-from vlasteer.language_policy import LanguageDataset
+from vlasteer.language_dataset import LanguageDataset
 from vlasteer.phases.presets import PRESETS
 from vlasteer.phases.schema import SFTConfig
 

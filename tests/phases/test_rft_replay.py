@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from vlasteer.errors import ConfigError
-from vlasteer.language_policy import LanguageDataset
+from vlasteer.language_dataset import LanguageDataset
 from vlasteer.phases.presets import PRESETS
 from vlasteer.phases.rft import replay_rows
 from vlasteer.phases.rft import sft_dataset_name

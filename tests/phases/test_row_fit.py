@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from vlasteer.errors import ConfigError
-from vlasteer.language_policy import LanguageDataset
+from vlasteer.language_dataset import LanguageDataset
 from vlasteer.phases import row_fit
 from vlasteer.phases.schema import SFTConfig
 

@@ -13,7 +13,7 @@ import pytest
 
 from vlasteer.config import write_json
 from vlasteer.errors import ConfigError
-from vlasteer.language_policy import LanguageDataset
+from vlasteer.language_dataset import LanguageDataset
 from vlasteer.phases.experiments import e3_scaling as scaling
 from vlasteer.phases.presets import PRESETS
 from vlasteer.phases.rundir import RunDir

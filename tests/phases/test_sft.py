@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from vlasteer import cli
-from vlasteer.language_policy import LanguageDataset
-from vlasteer.language_policy import TrainConfig
+from vlasteer.language_dataset import LanguageDataset
 from vlasteer.language_policy import load
+from vlasteer.lfp_training import TrainConfig
 from vlasteer.lfps import TRAIN_STATE
 from vlasteer.lfps import train_lfp
 from vlasteer.lfps.builtin import BuiltinLFP

@@ -17,12 +17,12 @@ from pathlib import Path
 
 from vlasteer.config import write_json
 from vlasteer.errors import ConfigError
+from vlasteer.language_dataset import LanguageDataset
 from vlasteer.language_policy import MANIFEST
-from vlasteer.language_policy import LanguageDataset
 from vlasteer.language_policy import LanguagePolicy
-from vlasteer.language_policy import TrainConfig
-from vlasteer.language_policy import TrainSummary
 from vlasteer.language_policy import load
+from vlasteer.lfp_training import TrainConfig
+from vlasteer.lfp_training import TrainSummary
 
 TRAIN_STATE = "train_state"
 """``OUT/train_state``: the step checkpoints a cut-short training resumes from."""

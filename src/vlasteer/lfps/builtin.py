@@ -59,14 +59,14 @@ from torch.nn import functional as F
 from vlasteer.environment import Observation
 from vlasteer.errors import ConfigError
 from vlasteer.errors import VlasteerError
-from vlasteer.language_policy import LanguageDataset
-from vlasteer.language_policy import TrainConfig
-from vlasteer.language_policy import TrainSummary
-from vlasteer.language_policy import TrainsWithFit
+from vlasteer.language_dataset import LanguageDataset
 from vlasteer.language_policy import check_inputs
 from vlasteer.language_policy import clean_line
 from vlasteer.language_policy import read_manifest
 from vlasteer.language_policy import write_manifest
+from vlasteer.lfp_training import TrainConfig
+from vlasteer.lfp_training import TrainSummary
+from vlasteer.lfp_training import TrainsWithFit
 from vlasteer.lfps.builtin_decoder import Decoded
 from vlasteer.lfps.builtin_decoder import greedy
 from vlasteer.lfps.builtin_inputs import Side
@@ -348,7 +348,7 @@ class BuiltinLFP(TrainsWithFit):
         lfp.net.load_state_dict(state)
         return lfp
 
-    # -- what the shared training loop needs (language_policy.Trainable) --------------------------
+    # -- what the shared training loop needs (lfp_training.Trainable) --------------------------
 
     def trainable_parameters(self) -> list[nn.Parameter]:
         return [p for p in self.net.parameters() if p.requires_grad]

@@ -42,11 +42,11 @@ from torch.nn import functional as F
 from vlasteer.environment import Observation
 from vlasteer.errors import ConfigError
 from vlasteer.errors import VlasteerError
-from vlasteer.language_policy import TrainsWithFit
 from vlasteer.language_policy import check_inputs
 from vlasteer.language_policy import clean_line
 from vlasteer.language_policy import read_manifest
 from vlasteer.language_policy import write_manifest
+from vlasteer.lfp_training import TrainsWithFit
 
 BACKEND = "qwen3vl"
 ADAPTER_DIR = "adapter"
@@ -369,7 +369,7 @@ class Qwen3VLLFP(TrainsWithFit):
             template_text=(path / PROMPT_FILE).read_text(),
         )
 
-    # -- what the shared training loop needs (language_policy.Trainable) --------------------------
+    # -- what the shared training loop needs (lfp_training.Trainable) --------------------------
 
     def trainable_parameters(self) -> list[torch.nn.Parameter]:
         return [p for p in self.model.parameters() if p.requires_grad]

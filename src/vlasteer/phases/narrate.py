@@ -84,7 +84,7 @@ def collect_exp(run: RunDir) -> dict:
 
 def narrate(run: RunDir) -> dict:
     """D_exp episodes → ``NarratorEpisode``s (one frame per replan step) → narrator → ``D_nar.npz``."""
-    from vlasteer.language_policy import LanguageDataset
+    from vlasteer.language_dataset import LanguageDataset
 
     t0 = time.perf_counter()
     out = run.dataset("nar")

@@ -76,7 +76,7 @@ def round_jobs(run: RunDir, r: int, driver: Path) -> list:
 def round_dataset(run: RunDir, r: int, previous, driver: Path):
     """D_nar_round{r}: ``previous`` (D_nar or the last round's dataset) plus round r's narrated rollouts."""
     from vlasteer.config import write_json
-    from vlasteer.language_policy import LanguageDataset
+    from vlasteer.language_dataset import LanguageDataset
     from vlasteer.phases.narrate import narrate_jobs
 
     out = run.dataset(f"nar_round{r}")

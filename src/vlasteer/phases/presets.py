@@ -21,7 +21,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from vlasteer.improvement_head import ImprovementHeadConfig
-from vlasteer.language_policy import train_preset
+from vlasteer.lfp_training import train_preset
 from vlasteer.phases.best_arm import BestArmConfig
 from vlasteer.phases.schema import CalibrateConfig
 from vlasteer.phases.schema import ExpConfig

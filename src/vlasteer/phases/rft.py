@@ -41,7 +41,7 @@ from vlasteer.phases.search import sft_closed_loop
 if TYPE_CHECKING:
     import pandas as pd
 
-    from vlasteer.language_policy import LanguageDataset
+    from vlasteer.language_dataset import LanguageDataset
 
 
 def sequence_digest(sequence: list[str]) -> str:
@@ -63,7 +63,7 @@ def collect(run: RunDir, prefix: str = "rft") -> dict:
     ``prefix`` starts the store job names (E5's distilled variants use their own, so no variant reuses
     another's rollouts).
     """
-    from vlasteer.language_policy import LanguageDataset
+    from vlasteer.language_dataset import LanguageDataset
     from vlasteer.rollouts.executor import Job
     from vlasteer.rollouts.language_sources import OpenLoopSequence
     from vlasteer.rollouts.rollout import RolloutConfig
@@ -202,7 +202,7 @@ def replay_rows(run: RunDir, d_rft: LanguageDataset, seed_offset: int = 0) -> La
     Drawn without replacement with the run's seed (all of them when there are fewer); None when
     ``rft.replay`` is 0 or no such row exists.
     """
-    from vlasteer.language_policy import load_run_dataset
+    from vlasteer.language_dataset import load_run_dataset
 
     want = round(run.config.rft.replay * len(d_rft))
     if want <= 0:
@@ -219,7 +219,7 @@ def replay_rows(run: RunDir, d_rft: LanguageDataset, seed_offset: int = 0) -> La
 
 def training_set(run: RunDir, d_rft: LanguageDataset, seed_offset: int = 0) -> tuple[LanguageDataset, dict]:
     """What RFT fine-tunes on: D_RFT plus its replay rows (``replay_rows``), and a summary of the replay."""
-    from vlasteer.language_policy import LanguageDataset
+    from vlasteer.language_dataset import LanguageDataset
 
     extra = replay_rows(run, d_rft, seed_offset)
     if extra is None:
@@ -231,7 +231,7 @@ def training_set(run: RunDir, d_rft: LanguageDataset, seed_offset: int = 0) -> t
 
 def run_rft(run: RunDir, prefix: str = "rft") -> dict:
     """Collect D_RFT (store jobs named ``prefix/...``) and fine-tune π^RFT from the run's π^SFT."""
-    from vlasteer.language_policy import load_run_dataset
+    from vlasteer.language_dataset import load_run_dataset
     from vlasteer.lfps import train_lfp
 
     t0 = time.perf_counter()

@@ -25,8 +25,8 @@ from pathlib import Path
 import numpy as np
 
 from vlasteer.config import write_json
+from vlasteer.language_dataset import LanguageDataset
 from vlasteer.language_policy import PREVIOUS_LINE
-from vlasteer.language_policy import LanguageDataset
 
 BATCH = 256
 FIT_FILE = "sft_fit.json"

@@ -4,7 +4,7 @@
     RUN/final.json             a final run's preset and first command (vlasteer.ledger)
     RUN/stages.json            which stages finished, when, how long they took, what they wrote
     RUN/store/                 the episode store (vlasteer.rollouts.store): every rollout of every stage
-    RUN/datasets/D_nar.npz     narrated dataset (language_policy.dataset_path)
+    RUN/datasets/D_nar.npz     narrated dataset (language_dataset.dataset_path)
     RUN/datasets/D_rft.npz     rejection fine-tuning dataset
     RUN/datasets/D_exp.json    which stored episodes make D_exp
     RUN/datasets/D_delta.json  (o_0 spec, task, context, Δ̂) rows for the improvement head
@@ -128,7 +128,7 @@ class RunDir:
         return self.root.joinpath(*parts)
 
     def dataset(self, name: str) -> Path:
-        from vlasteer.language_policy import dataset_path
+        from vlasteer.language_dataset import dataset_path
 
         return dataset_path(self.root, name)
 

@@ -15,8 +15,8 @@ from vlasteer.calibration import METHODS as CALIBRATION_METHODS
 from vlasteer.chat.openai_chat import ChatEndpointConfig
 from vlasteer.errors import ConfigError
 from vlasteer.errors import check_name
-from vlasteer.language_policy import TrainConfig
-from vlasteer.language_policy import train_preset
+from vlasteer.lfp_training import TrainConfig
+from vlasteer.lfp_training import train_preset
 from vlasteer.phases.best_arm import BestArmConfig
 from vlasteer.phases.schema_checks import parse_context
 from vlasteer.phases.schema_checks import positive as _positive

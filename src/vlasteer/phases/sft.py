@@ -37,7 +37,7 @@ def ensure_base(run: RunDir) -> Path:
     The built-in LFP's output layer scores only the tokens it is trained to say; π^Base is never
     trained, so it gets the tokens of D_nar's targets, what π^SFT starts from (``lfps/builtin.py``).
     """
-    from vlasteer.language_policy import load_run_dataset
+    from vlasteer.language_dataset import load_run_dataset
     from vlasteer.lfps import new_policy
 
     c = run.config
@@ -83,7 +83,7 @@ def reads_history(run: RunDir, dataset) -> bool:
 
 def run_sft(run: RunDir) -> dict:
     """π^SFT on D_nar, then ``sft.onpolicy_rounds`` rounds of on-policy narration; π^Base is saved too."""
-    from vlasteer.language_policy import load_run_dataset
+    from vlasteer.language_dataset import load_run_dataset
     from vlasteer.lfps import train_lfp
     from vlasteer.phases.onpolicy import run_rounds
 

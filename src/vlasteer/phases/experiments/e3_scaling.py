@@ -100,7 +100,7 @@ def rft_rows(run: RunDir, size: int) -> np.ndarray:
 
     ``vlasteer rft`` numbers the episodes of a pair ``pair * 10 000 + k`` with k the success's rank.
     """
-    from vlasteer.language_policy import load_run_dataset
+    from vlasteer.language_dataset import load_run_dataset
 
     data = load_run_dataset(run.root, "rft")
     if data.episode is None:
@@ -113,7 +113,7 @@ def rft_rows(run: RunDir, size: int) -> np.ndarray:
 
 def rft_steps(run: RunDir, size: int) -> tuple[int, int]:
     """(optimiser steps, D_RFT rows) of π^RFT_s: the full-data steps times the subset's share of the rows."""
-    from vlasteer.language_policy import load_run_dataset
+    from vlasteer.language_dataset import load_run_dataset
     from vlasteer.phases.rft import training_set
 
     d_rft = load_run_dataset(run.root, "rft")
@@ -126,7 +126,7 @@ def rft_steps(run: RunDir, size: int) -> tuple[int, int]:
 
 def train_rft(run: RunDir, size: int) -> Path:
     """π^RFT_s (the run's π^RFT when s = K'), trained for ``rft_steps``."""
-    from vlasteer.language_policy import load_run_dataset
+    from vlasteer.language_dataset import load_run_dataset
     from vlasteer.lfps import train_lfp
     from vlasteer.phases.rft import training_set
 
