@@ -20,10 +20,10 @@ from vlasteer.errors import VlasteerError
 from vlasteer.language_dataset import LanguageDataset
 from vlasteer.language_dataset import dataset_path
 from vlasteer.language_dataset import load_run_dataset
-from vlasteer.language_policy import MAX_LINE_CHARS
-from vlasteer.language_policy import check_inputs
-from vlasteer.language_policy import clean_line
 from vlasteer.language_policy import load
+from vlasteer.lfp_io import MAX_LINE_CHARS
+from vlasteer.lfp_io import check_inputs
+from vlasteer.lfp_io import clean_line
 from vlasteer.lfp_training import TRAIN_PRESETS
 from vlasteer.lfp_training import TrainConfig
 from vlasteer.lfp_training import _resume_key

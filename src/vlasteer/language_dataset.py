@@ -19,9 +19,9 @@ import numpy as np
 from vlasteer.environment import Observation
 from vlasteer.errors import ConfigError
 from vlasteer.errors import VlasteerError
-from vlasteer.language_policy import PREVIOUS_LINE
-from vlasteer.language_policy import check_inputs
-from vlasteer.language_policy import clean_line
+from vlasteer.lfp_io import PREVIOUS_LINE
+from vlasteer.lfp_io import check_inputs
+from vlasteer.lfp_io import clean_line
 
 
 @dataclass(frozen=True, eq=False)

@@ -15,8 +15,8 @@ from vlasteer.errors import ConfigError
 from vlasteer.errors import VlasteerError
 from vlasteer.language_dataset import LanguageDataset
 from vlasteer.language_policy import LanguagePolicy
-from vlasteer.language_policy import clean_line
 from vlasteer.language_policy import load
+from vlasteer.lfp_io import clean_line
 from vlasteer.lfp_training import TrainConfig
 from vlasteer.lfps import new_policy
 from vlasteer.lfps.builtin import BuiltinLFP

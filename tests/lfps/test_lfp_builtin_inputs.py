@@ -19,8 +19,8 @@ from test_lfp_builtin import TASK
 from vlasteer.errors import ConfigError
 from vlasteer.errors import VlasteerError
 from vlasteer.language_dataset import LanguageDataset
-from vlasteer.language_policy import PREVIOUS_LINE
 from vlasteer.language_policy import load
+from vlasteer.lfp_io import PREVIOUS_LINE
 from vlasteer.lfp_training import TrainConfig
 from vlasteer.lfps import new_policy
 from vlasteer.lfps import train_lfp

@@ -7,7 +7,7 @@ import pytest
 
 from vlasteer.environment import EpisodeSpec
 from vlasteer.errors import ConfigError
-from vlasteer.language_policy import PREVIOUS_LINE
+from vlasteer.lfp_io import PREVIOUS_LINE
 from vlasteer.rollouts.language_sources import ClosedLoopLFP
 from vlasteer.rollouts.language_sources import LanguageSource
 from vlasteer.rollouts.language_sources import OpenLoopSequence

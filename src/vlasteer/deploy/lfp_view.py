@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from vlasteer.language_policy import PREVIOUS_LINE
+from vlasteer.lfp_io import PREVIOUS_LINE
 
 # Where each openpi embodiment puts its images and state, mapped to what the LFP reads.
 _LAYOUTS: tuple[tuple[str, str, tuple[str, ...]], ...] = (

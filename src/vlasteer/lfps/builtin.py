@@ -60,10 +60,10 @@ from vlasteer.environment import Observation
 from vlasteer.errors import ConfigError
 from vlasteer.errors import VlasteerError
 from vlasteer.language_dataset import LanguageDataset
-from vlasteer.language_policy import check_inputs
-from vlasteer.language_policy import clean_line
 from vlasteer.language_policy import read_manifest
 from vlasteer.language_policy import write_manifest
+from vlasteer.lfp_io import check_inputs
+from vlasteer.lfp_io import clean_line
 from vlasteer.lfp_training import TrainConfig
 from vlasteer.lfp_training import TrainSummary
 from vlasteer.lfp_training import TrainsWithFit

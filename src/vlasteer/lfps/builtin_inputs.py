@@ -12,8 +12,8 @@ import numpy as np
 
 from vlasteer.environment import Observation
 from vlasteer.errors import VlasteerError
-from vlasteer.language_policy import PREVIOUS_LINE
-from vlasteer.language_policy import clean_line
+from vlasteer.lfp_io import PREVIOUS_LINE
+from vlasteer.lfp_io import clean_line
 
 
 def side_inputs(observations: Observation, n: int, *, state_dim: int, history: bool) -> Side:

@@ -42,10 +42,10 @@ from torch.nn import functional as F
 from vlasteer.environment import Observation
 from vlasteer.errors import ConfigError
 from vlasteer.errors import VlasteerError
-from vlasteer.language_policy import check_inputs
-from vlasteer.language_policy import clean_line
 from vlasteer.language_policy import read_manifest
 from vlasteer.language_policy import write_manifest
+from vlasteer.lfp_io import check_inputs
+from vlasteer.lfp_io import clean_line
 from vlasteer.lfp_training import TrainsWithFit
 
 BACKEND = "qwen3vl"

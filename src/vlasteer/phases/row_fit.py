@@ -26,7 +26,7 @@ import numpy as np
 
 from vlasteer.config import write_json
 from vlasteer.language_dataset import LanguageDataset
-from vlasteer.language_policy import PREVIOUS_LINE
+from vlasteer.lfp_io import PREVIOUS_LINE
 
 BATCH = 256
 FIT_FILE = "sft_fit.json"

@@ -31,7 +31,7 @@ from vlasteer.environment import Observation
 from vlasteer.environment import SubtaskOracle
 from vlasteer.environment import VecEnv
 from vlasteer.errors import ConfigError
-from vlasteer.language_policy import PREVIOUS_LINE
+from vlasteer.lfp_io import PREVIOUS_LINE
 
 
 class LanguageSourceError(RuntimeError):

@@ -19,7 +19,7 @@ from vlasteer.environment import EnvInfo
 from vlasteer.environment import EpisodeSpec
 from vlasteer.errors import ConfigError
 from vlasteer.errors import check_name
-from vlasteer.language_policy import PREVIOUS_LINE
+from vlasteer.lfp_io import PREVIOUS_LINE
 from vlasteer.rollouts.language_sources import LanguagePolicyLike
 from vlasteer.rollouts.language_sources import LanguageSourceError
 
