@@ -100,7 +100,7 @@ def main() -> int:
         return gate_outcome(pairs, np.asarray(e1_scores), threshold, e1_scores).to_dict()
 
     # the shipped gate, replayed, must be the stored π^CP
-    from vlasteer.calibration import load_threshold
+    from vlasteer.thresholds import load_threshold
 
     threshold = load_threshold(run.threshold_path)
     own = gate_outcome(pairs, pairs.psi, threshold, pairs.psi)

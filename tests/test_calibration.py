@@ -9,24 +9,24 @@ import warnings
 import numpy as np
 import pytest
 
-from vlasteer.calibration import CalibrationWarning
 from vlasteer.calibration import ConformalCalibrator
 from vlasteer.calibration import ImprovementGate
-from vlasteer.calibration import MondrianThreshold
-from vlasteer.calibration import Threshold
-from vlasteer.calibration import binomial_sf
-from vlasteer.calibration import conformal_rank
-from vlasteer.calibration import conformal_threshold
 from vlasteer.calibration import confusion
-from vlasteer.calibration import load_threshold
-from vlasteer.calibration import min_harmful_examples
-from vlasteer.calibration import mondrian_threshold
-from vlasteer.calibration import pac_min_harmful_examples
-from vlasteer.calibration import pac_rank
+from vlasteer.conformal_ranks import binomial_sf
+from vlasteer.conformal_ranks import conformal_rank
+from vlasteer.conformal_ranks import min_harmful_examples
+from vlasteer.conformal_ranks import pac_min_harmful_examples
+from vlasteer.conformal_ranks import pac_rank
 from vlasteer.errors import ConfigError
 from vlasteer.errors import UnknownNameError
 from vlasteer.errors import VlasteerError
 from vlasteer.phases.schema import CalibrateConfig
+from vlasteer.thresholds import CalibrationWarning
+from vlasteer.thresholds import MondrianThreshold
+from vlasteer.thresholds import Threshold
+from vlasteer.thresholds import conformal_threshold
+from vlasteer.thresholds import load_threshold
+from vlasteer.thresholds import mondrian_threshold
 
 ALPHAS = (0.05, 0.10, 0.15, 0.20, 0.25, 0.30, 0.35, 0.40)
 

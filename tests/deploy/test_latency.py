@@ -15,7 +15,6 @@ from steer_fakes import FakeLFP
 from steer_fakes import PsiHead
 
 from vlasteer.calibration import ImprovementGate
-from vlasteer.calibration import Threshold
 from vlasteer.deploy.latency import PacedVLA
 from vlasteer.deploy.latency import markdown
 from vlasteer.deploy.latency import measure
@@ -24,6 +23,7 @@ from vlasteer.environment import EpisodeSpec
 from vlasteer.envs.tabletop import TRAIN_TASKS
 from vlasteer.envs.tabletop import TabletopConfig
 from vlasteer.envs.tabletop import TabletopEnv
+from vlasteer.thresholds import Threshold
 
 ARMS = [("vla_only", None), ("sync", "fake"), ("async", "fake")]
 

@@ -351,7 +351,7 @@ def test_cp_gate_psi_and_decision_are_logged_per_connection(upstream, tmp_path):
     from steer_fakes import PsiHead
 
     from vlasteer.calibration import ImprovementGate
-    from vlasteer.calibration import Threshold
+    from vlasteer.thresholds import Threshold
 
     lfp = FakeLFP()
     gate = ImprovementGate(lfp.features, PsiHead(), Threshold(q_hat=0.5, method="conformal", alpha=0.1))

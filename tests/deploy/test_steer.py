@@ -14,7 +14,6 @@ from steer_fakes import FakeLFP
 from steer_fakes import PsiHead
 from steer_fakes import obs
 
-from vlasteer.calibration import Threshold
 from vlasteer.deploy.steering import AsyncLFP
 from vlasteer.deploy.steering import SteerConfig
 from vlasteer.deploy.steering import SteeredVLA
@@ -27,6 +26,7 @@ from vlasteer.rollouts.rollout import run_episodes
 from vlasteer.testing.fakes import PointReachEnv
 from vlasteer.testing.fakes import PromptedPointVLA
 from vlasteer.testing.fakes import point_specs
+from vlasteer.thresholds import Threshold
 
 
 def _steerer(variant: str, lfp: FakeLFP, tmp_path=None, q_hat: float = 0.5, **kw) -> Steerer:
@@ -130,7 +130,7 @@ def test_rollout_path_records_the_decision_and_every_l_t():
 
 def test_rollout_path_puts_psi_into_the_episode_record():
     from vlasteer.calibration import ImprovementGate
-    from vlasteer.calibration import Threshold
+    from vlasteer.thresholds import Threshold
 
     class Head:
         def predict(self, features):

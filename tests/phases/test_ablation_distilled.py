@@ -16,7 +16,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vlasteer.calibration import Threshold
 from vlasteer.environment import EpisodeSpec
 from vlasteer.errors import ConfigError
 from vlasteer.phases.experiments import e5_distilled as ablation
@@ -27,6 +26,7 @@ from vlasteer.phases.schema_evaluate import AblationConfig
 from vlasteer.results import Cell
 from vlasteer.results import Experiment
 from vlasteer.results import Table
+from vlasteer.thresholds import Threshold
 
 TASK = "cube_sort"
 CONTEXT = "nominal/nominal"

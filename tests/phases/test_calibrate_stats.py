@@ -8,13 +8,13 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from vlasteer.calibration import MondrianThreshold
 from vlasteer.environment import EpisodeSpec
 from vlasteer.phases.calibrate import d_cal_rows
 from vlasteer.phases.calibrate import fit_threshold
 from vlasteer.phases.calibrate import prompt_groups
 from vlasteer.phases.improvement import delta_hat
 from vlasteer.phases.schema import CalibrateConfig
+from vlasteer.thresholds import MondrianThreshold
 
 
 def _rollouts(outcomes):

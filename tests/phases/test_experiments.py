@@ -127,11 +127,11 @@ def test_e7_averages_only_successful_lengths(run: RunDir) -> None:
 def test_refused_episodes_are_copied_from_the_vlas_and_counted(run: RunDir) -> None:
     """A gated method's refused episode is the VLA's of the same seed: written into the method's store job
     with gate False, ψ from the NR episode and meta.reused_from, and counted; steered ones are left to run."""
-    from vlasteer.calibration import Threshold
     from vlasteer.phases.evaluate import _prefill_refused
     from vlasteer.phases.evaluate import _reused_counts
     from vlasteer.rollouts.executor import Job
     from vlasteer.rollouts.language_sources import TaskInstruction
+    from vlasteer.thresholds import Threshold
 
     specs = [EpisodeSpec("cube_sort", "nominal", 100 + i, "nominal") for i in range(4)]
     vla = [result(s, i % 2 == 0, 40 + i) for i, s in enumerate(specs)]
@@ -217,9 +217,9 @@ def test_no_import_cycles_in_the_package() -> None:
 def test_e4_labels_with_d_cal_s_estimator_and_counts_by_combination(run: RunDir, monkeypatch) -> None:
     """E4 on made-up episodes and scores: each test label is NR's success minus independent base episodes'
     (the D_cal estimator), confusion counts and the effective m are those computed here by hand."""
-    from vlasteer.calibration import conformal_threshold
     from vlasteer.config import write_json
     from vlasteer.phases.experiments import e4_refusal
+    from vlasteer.thresholds import conformal_threshold
 
     res = fake_results(run)
     main = [k[1:] for k in res if k[0] == "vla"]
@@ -275,9 +275,9 @@ def test_rollouts_reuse_refusals_in_main_combinations_and_run_compose_as_before(
 ) -> None:
     """The stage plan: non-gated methods first, then RFT/CP with their refused episodes copied from the VLA's
     (where the combination has NR episodes to read ψ from); Compose, which has no NR, runs RFT/CP whole."""
-    from vlasteer.calibration import Threshold
     from vlasteer.phases import evaluate as ev
     from vlasteer.rollouts.language_sources import TaskInstruction
+    from vlasteer.thresholds import Threshold
 
     cfg = dataclasses.replace(
         run.config,

@@ -287,12 +287,12 @@ def test_replaying_the_run_s_own_gates_gives_its_stored_cp_and_rft_episodes(quic
 
     import numpy as np
 
-    from vlasteer.calibration import Threshold
-    from vlasteer.calibration import load_threshold
     from vlasteer.phases.gate_replay import e1_pairs
     from vlasteer.phases.gate_replay import replay
     from vlasteer.phases.rundir import RunDir
     from vlasteer.phases.snapshot import load_snapshot
+    from vlasteer.thresholds import Threshold
+    from vlasteer.thresholds import load_threshold
 
     root: Path = quick_run["run"]
     run = RunDir(dataclasses.replace(load_snapshot(root / "config.json"), run=root))

@@ -222,9 +222,9 @@ def test_one_source_per_spec_shares_the_batch_and_isolates_faults():
 
 def test_steered_records_psi_from_an_improvement_gate_and_the_store_keeps_it(tmp_path):
     from vlasteer.calibration import ImprovementGate
-    from vlasteer.calibration import Threshold
     from vlasteer.rollouts.store import EpisodeStore
     from vlasteer.rollouts.store import run_stored
+    from vlasteer.thresholds import Threshold
 
     class Head:  # ψ = +1 for "left" tasks, -1 otherwise, read from the features below
         def predict(self, features):

@@ -9,8 +9,6 @@ import warnings
 import numpy as np
 import pytest
 
-from vlasteer.calibration import CalibrationWarning
-from vlasteer.calibration import conformal_threshold
 from vlasteer.errors import VlasteerError
 from vlasteer.stats.calibration import gate_statistics
 from vlasteer.stats.calibration import group_splits
@@ -18,6 +16,8 @@ from vlasteer.stats.calibration import grouped_alpha_sweep
 from vlasteer.stats.calibration import harmful_count
 from vlasteer.stats.calibration import leave_one_condition_out
 from vlasteer.stats.calibration import rate_interval
+from vlasteer.thresholds import CalibrationWarning
+from vlasteer.thresholds import conformal_threshold
 
 Z95 = 1.6448536269514722  # Φ⁻¹(0.95)
 

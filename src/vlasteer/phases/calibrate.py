@@ -14,7 +14,7 @@ k = ⌈(m + 1)(1 − α)⌉ over the m harmful scores; +inf with a warning when 
 every score to ``RUN/threshold.json``; the rows go to ``RUN/datasets/D_cal.json``.
 
 With ``--calibrate.per-task`` (Mondrian) each training task gets its own q̂ from its own rows, and the gate
-uses its episode's task's (``calibration.MondrianThreshold``: threshold.json then holds one threshold per
+uses its episode's task's (``thresholds.MondrianThreshold``: threshold.json then holds one threshold per
 task, the pooled one for ``--calibrate.fallback pooled``, and which instruction belongs to which task).
 """
 
@@ -40,13 +40,13 @@ from vlasteer.phases.rundir import open_run
 from vlasteer.phases.rundir import stage_config
 
 if TYPE_CHECKING:
-    from vlasteer.calibration import AnyThreshold
     from vlasteer.phases.schema import CalibrateConfig
+    from vlasteer.thresholds import AnyThreshold
 
 
 def run_calibrate(run: RunDir, steered_prefix: str = "calibrate") -> dict:
     """D_cal and q̂ at ``calibrate.alpha``; ``steered_prefix`` names the steered arm's store jobs."""
-    from vlasteer.calibration import MondrianThreshold
+    from vlasteer.thresholds import MondrianThreshold
 
     t0 = time.perf_counter()
     c = run.config
@@ -108,8 +108,8 @@ def fit_threshold(
 
     Returns the threshold and the calibrator's warnings (e.g. too few harmful rows), for the stage to print.
     """
-    from vlasteer.calibration import CalibrationWarning
     from vlasteer.calibration import ConformalCalibrator
+    from vlasteer.thresholds import CalibrationWarning
 
     deltas = np.array([r["delta_hat"] for r in rows])
     with warnings.catch_warnings(record=True) as caught:

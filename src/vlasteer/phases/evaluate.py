@@ -84,8 +84,8 @@ def source_factory(run: RunDir, method: str):
 
 def gate_threshold(run: RunDir, method: str):
     """The ``Threshold`` the gate of ``method`` (rft or cp) applies to ψ(o_0)."""
-    from vlasteer.calibration import Threshold
-    from vlasteer.calibration import load_threshold
+    from vlasteer.thresholds import Threshold
+    from vlasteer.thresholds import load_threshold
 
     if method == "rft":
         return Threshold.fixed(0.0)
@@ -174,8 +174,8 @@ def _prefill_refused(run: RunDir, job, threshold, vla: Sequence[Any], nr: Sequen
     """
     import dataclasses
 
-    from vlasteer.calibration import Threshold
     from vlasteer.rollouts.store import episode_key
+    from vlasteer.thresholds import Threshold
 
     if type(threshold) is not Threshold:  # a per-task threshold needs the gate's own grouping: run it
         return 0

@@ -95,9 +95,9 @@ def steered(lfp_path: str, head_path: str, threshold: float | str, device: str =
     infrastructure error the engine retries, and the decisions and ψ land in ``EpisodeResult``.
     """
     from vlasteer.calibration import ImprovementGate
-    from vlasteer.calibration import Threshold
-    from vlasteer.calibration import load_threshold
     from vlasteer.rollouts.language_sources import Steered
+    from vlasteer.thresholds import Threshold
+    from vlasteer.thresholds import load_threshold
 
     def build():
         policy = lfp(lfp_path, device)

@@ -10,8 +10,6 @@ from dataclasses import dataclass
 from dataclasses import field
 from typing import Literal
 
-from vlasteer.calibration import FALLBACKS
-from vlasteer.calibration import METHODS as CALIBRATION_METHODS
 from vlasteer.chat.openai_chat import ChatEndpointConfig
 from vlasteer.errors import ConfigError
 from vlasteer.errors import check_name
@@ -21,6 +19,8 @@ from vlasteer.phases.best_arm import BestArmConfig
 from vlasteer.phases.schema_checks import parse_context
 from vlasteer.phases.schema_checks import positive as _positive
 from vlasteer.phases.schema_checks import unit as _unit
+from vlasteer.thresholds import FALLBACKS
+from vlasteer.thresholds import METHODS as CALIBRATION_METHODS
 
 
 @dataclass(frozen=True)

@@ -15,8 +15,8 @@ repeated, not independent ones, so every statistic here treats the combination a
   and TPR whose sample sizes are the harmful / helpful *combinations*.
 
 Labels follow ``vlasteer.calibration``: Y = 1{Δ̂ ≥ 0}, so Δ̂ = 0 counts as helpful everywhere.
-Thresholds come from ``vlasteer.calibration.conformal_threshold`` and decisions from its
-``confusion``; nothing here re-derives the conformal quantile.
+Thresholds come from ``vlasteer.thresholds.conformal_threshold`` and decisions from
+``vlasteer.calibration.confusion``; nothing here re-derives the conformal quantile.
 
 The binomial margin of a test FPR at target α (``fpr_margin``) is the one-sided z-bound
 z_level · √(α(1 − α)(1/m_test + 1/(m_cal + 1))), with m_test and m_cal counted in harmful
@@ -36,12 +36,12 @@ from typing import Any
 
 import numpy as np
 
-from vlasteer.calibration import CalibrationWarning
 from vlasteer.calibration import Confusion
-from vlasteer.calibration import conformal_threshold
 from vlasteer.calibration import confusion
 from vlasteer.errors import ConfigError
 from vlasteer.errors import VlasteerError
+from vlasteer.thresholds import CalibrationWarning
+from vlasteer.thresholds import conformal_threshold
 
 ALPHAS = (0.05, 0.10, 0.15, 0.20, 0.25, 0.30, 0.35, 0.40)
 

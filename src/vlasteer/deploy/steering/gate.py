@@ -12,14 +12,14 @@ import math
 from collections.abc import Sequence
 from typing import Any
 
-from vlasteer.calibration import AnyThreshold
 from vlasteer.calibration import ImprovementGate
-from vlasteer.calibration import Threshold
-from vlasteer.calibration import load_threshold
 from vlasteer.deploy.steering.config import SteerConfig
 from vlasteer.environment import Observation
 from vlasteer.errors import ConfigError
 from vlasteer.rollouts.language_sources import Gate
+from vlasteer.thresholds import AnyThreshold
+from vlasteer.thresholds import Threshold
+from vlasteer.thresholds import load_threshold
 
 
 def threshold_for(config: SteerConfig) -> AnyThreshold:

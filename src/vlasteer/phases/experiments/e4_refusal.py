@@ -38,15 +38,15 @@ from vlasteer.results import Table
 
 def experiment_e4(run: RunDir, res: Results) -> Experiment | None:
     """Refusal: NR/RFT/CP success, confusion matrices, the α sweep and success against FPR."""
-    from vlasteer.calibration import CalibrationWarning
-    from vlasteer.calibration import Threshold
-    from vlasteer.calibration import conformal_threshold
     from vlasteer.calibration import confusion
-    from vlasteer.calibration import load_threshold
     from vlasteer.stats.calibration import ALPHAS
     from vlasteer.stats.calibration import grouped_alpha_sweep
     from vlasteer.stats.calibration import harmful_count
     from vlasteer.stats.calibration import leave_one_condition_out
+    from vlasteer.thresholds import CalibrationWarning
+    from vlasteer.thresholds import Threshold
+    from vlasteer.thresholds import conformal_threshold
+    from vlasteer.thresholds import load_threshold
 
     e = run.config.evaluate
     if not {"vla", "nr"} <= set(e.methods):

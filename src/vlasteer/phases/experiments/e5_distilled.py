@@ -86,9 +86,9 @@ def held_steered(lfp_path: str, head_path: str, threshold: str, device: str = "c
     Shared across the jobs of a worker, like ``factories.steered``, so the engine batches their LFP calls.
     """
     from vlasteer.calibration import ImprovementGate
-    from vlasteer.calibration import load_threshold
     from vlasteer.phases import factories
     from vlasteer.rollouts.language_sources import Steered
+    from vlasteer.thresholds import load_threshold
 
     stamps = tuple(
         str(Path(p).stat().st_mtime_ns) for p in (Path(lfp_path) / "lfp.json", head_path, threshold)
