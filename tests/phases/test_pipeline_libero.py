@@ -40,7 +40,7 @@ from vlasteer.envs.registry import LiberoEnvOptions  # noqa: E402
 from vlasteer.errors import VlasteerError  # noqa: E402
 from vlasteer.improvement_head import ImprovementHeadConfig  # noqa: E402
 from vlasteer.lfp_training import train_preset  # noqa: E402
-from vlasteer.phases.best_arm import BestArmConfig  # noqa: E402
+from vlasteer.phases.best_arm_config import BestArmConfig  # noqa: E402
 from vlasteer.phases.presets import PRESETS  # noqa: E402
 from vlasteer.phases.schema import CalibrateConfig  # noqa: E402
 from vlasteer.phases.schema import ExpConfig  # noqa: E402

@@ -11,8 +11,8 @@ import pytest
 from vlasteer.config import parse
 from vlasteer.config import write_json
 from vlasteer.errors import VlasteerError
-from vlasteer.phases.best_arm import BASE
-from vlasteer.phases.best_arm import BestArmConfig
+from vlasteer.phases.best_arm_config import BASE
+from vlasteer.phases.best_arm_config import BestArmConfig
 from vlasteer.phases.search_pools import E8_SEED_SPACE
 from vlasteer.phases.search_pools import KINDS
 from vlasteer.phases.search_pools import PROBLEM_STRIDE

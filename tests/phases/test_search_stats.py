@@ -8,9 +8,9 @@ from types import SimpleNamespace
 import pytest
 
 from vlasteer.environment import EpisodeSpec
-from vlasteer.phases.best_arm import BASE
-from vlasteer.phases.best_arm import BestArmConfig
 from vlasteer.phases.best_arm import make_search
+from vlasteer.phases.best_arm_config import BASE
+from vlasteer.phases.best_arm_config import BestArmConfig
 from vlasteer.phases.search import choose_seed_rollout
 from vlasteer.phases.search import d_delta_rows
 from vlasteer.phases.search import search_entry

@@ -29,6 +29,10 @@ pulls allowed; ``skip(arm)`` gives up on a rollout index that keeps failing; ``s
 whole state through JSON. Asking twice without telling returns the same pulls, and telling more
 than is owed raises, so a restarted search never repeats a rollout. A rollout that failed for
 infrastructure reasons is simply not told; it stays owed and is asked again.
+
+The config and the value types (``BestArmConfig``, ``BASE``, ``Pull``, ``ArmEstimate``) live in
+``best_arm_config.py``; the KL confidence bounds (``kl_bounds``, ``exploration_rate``) in
+``best_arm_bounds.py``.
 """
 
 from __future__ import annotations
@@ -42,138 +46,20 @@ from dataclasses import dataclass
 from dataclasses import field
 from pathlib import Path
 from typing import Any
-from typing import Literal
 
 import numpy as np
 
 from vlasteer.config import write_json
-from vlasteer.errors import ConfigError
 from vlasteer.errors import VlasteerError
 from vlasteer.errors import check_name
+from vlasteer.phases.best_arm_bounds import exploration_rate
+from vlasteer.phases.best_arm_bounds import kl_bounds
+from vlasteer.phases.best_arm_config import BASE
+from vlasteer.phases.best_arm_config import ArmEstimate
+from vlasteer.phases.best_arm_config import BestArmConfig
+from vlasteer.phases.best_arm_config import Pull
 
-BASE = "__base__"
-"""The arm id of base rollouts (the VLA with the plain task instruction)."""
-
-METHODS = ("successive_halving", "lucb", "elimination")
 FORMAT = "vlasteer.best_arm/1"
-
-
-@dataclass(frozen=True)
-class BestArmConfig:
-    """How interactive search spends rollouts on the candidates of one (task, context)."""
-
-    method: Literal["successive_halving", "lucb", "elimination"] = "successive_halving"
-    """"successive_halving" (the paper), or an adaptive method: "lucb" or "elimination"."""
-    initial_rollouts: int = 25
-    """Successive halving: rollouts for every candidate in the first round (the paper's M = 25)."""
-    keep_top: int = 8
-    """Successive halving: candidates kept after the first round (the paper's G = 8)."""
-    extra_rollouts: int = 75
-    """Successive halving: further rollouts for each kept candidate (the paper's 75)."""
-    base_rollouts: int = 100
-    """Rollouts of the base VLA with the task instruction, for Δ̂ (shared by all candidates)."""
-    delta: float = 0.1
-    """Adaptive: confidence level of the KL bounds (smaller: wider bounds, later stopping)."""
-    epsilon: float = 0.05
-    """Adaptive: stop once the leader is provably within epsilon (success rate) of the best."""
-    warmup_rollouts: int = 10
-    """Adaptive: rollouts for every candidate before the confidence bounds steer allocation."""
-    batch_rollouts: int = 5
-    """Adaptive: rollouts per pulled candidate per round (executors run rollouts in batches)."""
-    challengers: int = 1
-    """LUCB: challengers pulled beside the leader each round (1 is classic LUCB; more means fewer rounds)."""
-    budget: int | None = None
-    """Adaptive: cap on candidate rollouts; None caps at half of what successive halving would spend."""
-    seed: int = 0
-    """Seeds the tie-break order between candidates with equal means."""
-
-    def __post_init__(self) -> None:
-        check_name("best-arm method", self.method, METHODS)
-        positive = ("initial_rollouts", "keep_top", "warmup_rollouts", "batch_rollouts", "challengers")
-        for name in positive:
-            if getattr(self, name) < 1:
-                raise ConfigError(f"{name} must be at least 1, got {getattr(self, name)}.")
-        for name in ("extra_rollouts", "base_rollouts"):
-            if getattr(self, name) < 0:
-                raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}.")
-        if not 0.0 < self.delta < 1.0:
-            raise ConfigError(f"delta must be strictly between 0 and 1 (e.g. 0.1), got {self.delta}.")
-        if not 0.0 <= self.epsilon < 1.0:
-            raise ConfigError(
-                f"epsilon must be in [0, 1) (a success-rate gap, e.g. 0.05), got {self.epsilon}."
-            )
-        if self.budget is not None and self.budget < 1:
-            raise ConfigError(f"budget must be a positive number of rollouts or None, got {self.budget}.")
-
-    def sh_budget(self, n_candidates: int) -> int:
-        """Candidate rollouts successive halving spends on ``n_candidates`` (base rollouts excluded)."""
-        return n_candidates * self.initial_rollouts + min(n_candidates, self.keep_top) * self.extra_rollouts
-
-
-@dataclass(frozen=True)
-class Pull:
-    """Run ``count`` rollouts of ``arm``: its rollouts number ``first`` … ``first + count - 1``."""
-
-    arm: str
-    first: int
-    count: int
-
-
-@dataclass(frozen=True)
-class ArmEstimate:
-    """One arm's tally; Δ̂ and its standard error are against the base arm."""
-
-    arm: str
-    pulls: int
-    successes: int
-    mean: float
-    se: float
-    delta_hat: float
-    delta_se: float
-    alive: bool
-
-
-# --------------------------------------------------------------------------------------------
-# KL confidence bounds for Bernoulli means
-# --------------------------------------------------------------------------------------------
-
-
-def _kl(p: np.ndarray, q: np.ndarray) -> np.ndarray:
-    p = np.minimum(np.maximum(p, 1e-12), 1 - 1e-12)
-    q = np.minimum(np.maximum(q, 1e-12), 1 - 1e-12)
-    return p * np.log(p / q) + (1 - p) * np.log((1 - p) / (1 - q))
-
-
-def kl_bounds(successes: np.ndarray, pulls: np.ndarray, beta: float) -> tuple[np.ndarray, np.ndarray]:
-    """(lower, upper) (K,): the q with pulls · kl(p̂, q) ≤ beta farthest below / above p̂ (bisection)."""
-    pulls = np.asarray(pulls, dtype=np.float64)
-    k = pulls.size
-    n = np.maximum(pulls, 1e-12)
-    p = np.asarray(successes, dtype=np.float64) / n
-    # one bisection for both sides: the first K entries search above p̂, the last K below
-    pp = np.concatenate([p, p])
-    level = np.concatenate([beta / n, beta / n])
-    up = np.arange(2 * k) < k
-    lo = np.where(up, pp, 0.0)
-    hi = np.where(up, 1.0, pp)
-    for _ in range(30):  # 2^-30: far below any gap that matters
-        mid = (lo + hi) / 2
-        inside = _kl(pp, mid) <= level
-        move_lo = inside == up  # above p̂: inside moves the low end up; below p̂: outside does
-        lo = np.where(move_lo, mid, lo)
-        hi = np.where(move_lo, hi, mid)
-    upper, lower = hi[:k], lo[k:]
-    unpulled = pulls == 0
-    return np.where(unpulled, 0.0, lower), np.where(unpulled, 1.0, upper)
-
-
-def exploration_rate(total_pulls: int, n_arms: int, delta: float) -> float:
-    """β(t, δ) = log((1 + log t) / δ), the rate Kaufmann & Kalyanakrishnan (2013) use in their
-    experiments with KL-LUCB. It is a practical choice, not a worst-case anytime bound (that
-    would add a union over the arms and a polynomial in t, and never certify anything within the
-    paper's budgets); ``bench/search_efficiency.py`` measures the error rate it gives."""
-    del n_arms  # kept in the signature so a stricter rate can union over the arms
-    return math.log((1.0 + math.log(max(total_pulls, 1))) / delta)
 
 
 # --------------------------------------------------------------------------------------------
@@ -549,16 +435,10 @@ def load_search(path: str | Path) -> BestArmSearch:
 
 
 __all__ = [
-    "BASE",
     "LUCB",
-    "ArmEstimate",
-    "BestArmConfig",
     "BestArmSearch",
-    "Pull",
     "SuccessiveElimination",
     "SuccessiveHalving",
-    "exploration_rate",
-    "kl_bounds",
     "load_search",
     "make_search",
 ]

@@ -22,7 +22,7 @@ from pathlib import Path
 
 from vlasteer.improvement_head import ImprovementHeadConfig
 from vlasteer.lfp_training import train_preset
-from vlasteer.phases.best_arm import BestArmConfig
+from vlasteer.phases.best_arm_config import BestArmConfig
 from vlasteer.phases.schema import CalibrateConfig
 from vlasteer.phases.schema import ExpConfig
 from vlasteer.phases.schema import HeadLabelConfig

@@ -17,7 +17,7 @@ from vlasteer.errors import ConfigError
 from vlasteer.errors import check_name
 from vlasteer.lfp_training import TrainConfig
 from vlasteer.lfp_training import train_preset
-from vlasteer.phases.best_arm import BestArmConfig
+from vlasteer.phases.best_arm_config import BestArmConfig
 from vlasteer.phases.schema_checks import parse_context
 from vlasteer.phases.schema_checks import positive as _positive
 from vlasteer.phases.schema_checks import unit as _unit

@@ -35,10 +35,10 @@ from typing import Any
 from vlasteer.config import write_json
 from vlasteer.environment import EpisodeSpec
 from vlasteer.errors import VlasteerError
-from vlasteer.phases.best_arm import BASE
 from vlasteer.phases.best_arm import BestArmSearch
 from vlasteer.phases.best_arm import load_search
 from vlasteer.phases.best_arm import make_search
+from vlasteer.phases.best_arm_config import BASE
 from vlasteer.phases.rundir import BASE_OFFSET
 from vlasteer.phases.rundir import RunDir
 from vlasteer.phases.rundir import header

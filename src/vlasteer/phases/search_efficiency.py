@@ -18,9 +18,9 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from vlasteer.phases.best_arm import BASE
-from vlasteer.phases.best_arm import BestArmConfig
 from vlasteer.phases.best_arm import make_search
+from vlasteer.phases.best_arm_config import BASE
+from vlasteer.phases.best_arm_config import BestArmConfig
 
 SCENARIOS = {
     # candidates spread widely around the base rate: many clearly bad rewrites, a few good ones

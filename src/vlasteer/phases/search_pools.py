@@ -23,7 +23,7 @@ import numpy as np
 
 from vlasteer.environment import EpisodeSpec
 from vlasteer.errors import VlasteerError
-from vlasteer.phases.best_arm import BASE
+from vlasteer.phases.best_arm_config import BASE
 
 E8_SEED_SPACE = 3_000_000_000
 """First episode seed of this bench: far above every pipeline stage's seeds and the VLA's training seeds."""

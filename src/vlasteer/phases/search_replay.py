@@ -21,9 +21,9 @@ from typing import Any
 import numpy as np
 
 from vlasteer.errors import VlasteerError
-from vlasteer.phases.best_arm import BASE
-from vlasteer.phases.best_arm import BestArmConfig
 from vlasteer.phases.best_arm import make_search
+from vlasteer.phases.best_arm_config import BASE
+from vlasteer.phases.best_arm_config import BestArmConfig
 from vlasteer.phases.search_pools import Backends
 from vlasteer.phases.search_pools import PoolCache
 from vlasteer.phases.search_pools import Problem
