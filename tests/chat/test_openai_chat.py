@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from vlasteer.chat.chat_config import ChatConfig
+from vlasteer.chat.messages import extract_json
+from vlasteer.chat.messages import user_message
 from vlasteer.chat.openai_chat import ChatClient
-from vlasteer.chat.openai_chat import ChatConfig
 from vlasteer.chat.openai_chat import ChatError
-from vlasteer.chat.openai_chat import extract_json
-from vlasteer.chat.openai_chat import user_message
 from vlasteer.errors import ConfigError
 from vlasteer.testing.openai_server import FakeChatServer
 from vlasteer.testing.openai_server import Reply

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from vlasteer.chat.openai_chat import ChatConfig
+from vlasteer.chat.chat_config import ChatConfig
 from vlasteer.narrator import NarrationResult
 from vlasteer.narrator import Narrator
 from vlasteer.narrator import NarratorEpisode

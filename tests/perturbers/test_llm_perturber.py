@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from vlasteer.chat.openai_chat import ChatConfig
+from vlasteer.chat.chat_config import ChatConfig
 from vlasteer.perturber import Perturber
 from vlasteer.perturber import PerturberError
 from vlasteer.perturbers import make_perturber

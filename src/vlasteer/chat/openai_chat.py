@@ -16,217 +16,35 @@ request shape. What it adds over a bare request is what a batch of hundreds of n
   ``circuit_cooldown_s`` one request is let through to probe it, and a success closes the breaker;
 - a ``ChatError`` naming the endpoint and the cause when it gives up.
 
-Images go in as base64 data URLs (``user_message(text, images)``). ``extract_json`` pulls the first
-JSON value out of a model's reply (code fences and chatter around it are common).
+Its config (``ChatConfig``) lives in ``chat_config.py``; the message builders (``user_message`` and
+its siblings) and ``extract_json`` in ``messages.py``.
 """
 
 from __future__ import annotations
 
-import base64
 import http.client
-import io
 import json
-import os
 import random
-import re
 import ssl
 import threading
 import time
 import urllib.parse
 from collections.abc import Callable
-from collections.abc import Iterable
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
-from dataclasses import field
 from typing import Any
 from typing import TypeVar
 
-import numpy as np
-
-from vlasteer.errors import ConfigError
+from vlasteer.chat.chat_config import ChatConfig
+from vlasteer.chat.messages import Message
 from vlasteer.errors import VlasteerError
 
 T = TypeVar("T")
 R = TypeVar("R")
 
-Message = dict[str, Any]
-
 
 class ChatError(VlasteerError):
     """The endpoint could not give a usable reply (unreachable, timed out, HTTP error, not chat JSON)."""
-
-
-@dataclass(frozen=True)
-class ChatConfig:
-    """Where the chat endpoint is and how patiently to talk to it."""
-
-    base_url: str = "http://127.0.0.1:8000/v1"
-    """Endpoint root; requests go to ``{base_url}/chat/completions`` (vLLM/SGLang: .../v1, Ollama: :11434/v1)."""
-    model: str = "default"
-    """Model name the server expects in the request body."""
-    api_key: str = field(default="", repr=False)
-    """Bearer token; empty means read it from the environment variable ``api_key_env``."""
-    api_key_env: str = "OPENAI_API_KEY"
-    """Environment variable holding the key when ``api_key`` is empty (no key is sent if unset too)."""
-    temperature: float = 0.0
-    """Sampling temperature; 0 asks for greedy decoding, which keeps narrations reproducible."""
-    max_tokens: int = 0
-    """Completion length cap; 0 leaves it to the server."""
-    seed: int = -1
-    """Sampling seed sent to servers that honour it; -1 sends none."""
-    json_mode: bool = False
-    """Send ``response_format={"type": "json_object"}`` (vLLM, SGLang and OpenAI honour it; some servers reject it)."""
-    connect_timeout_s: float = 10.0
-    """Seconds to open the TCP (and TLS) connection."""
-    request_timeout_s: float = 120.0
-    """Seconds for one attempt from sending the request to the last byte of the reply."""
-    max_retries: int = 4
-    """Retries after the first attempt on connection errors, timeouts, 5xx and 429."""
-    backoff_s: float = 1.0
-    """First backoff; it doubles on each retry, with up to 25% jitter."""
-    backoff_max_s: float = 30.0
-    """Longest single backoff (also caps a server's ``Retry-After``)."""
-    concurrency: int = 8
-    """Most requests in flight at once across all threads using one client."""
-    circuit_breaker: int = 3
-    """After this many consecutive requests gave up, fail fast (see ``circuit_cooldown_s``); 0 disables it."""
-    circuit_cooldown_s: float = 30.0
-    """While the breaker is open, one request is let through to probe the endpoint every this many seconds."""
-    image_format: str = "png"
-    """How frames are encoded into data URLs: "png" (lossless) or "jpeg" (smaller requests)."""
-
-    def __post_init__(self) -> None:
-        parsed = urllib.parse.urlparse(self.base_url)
-        if parsed.scheme not in ("http", "https") or not parsed.hostname:
-            raise ConfigError(
-                f"base_url {self.base_url!r} is not an http(s) URL; pass e.g. --base-url http://127.0.0.1:8000/v1"
-            )
-        if not self.model:
-            raise ConfigError(
-                "model is empty; pass the model name the server serves, e.g. --model Qwen/Qwen3-VL-8B"
-            )
-        for name in ("connect_timeout_s", "request_timeout_s"):
-            if not getattr(self, name) > 0:
-                raise ConfigError(f"{name} must be > 0 seconds, got {getattr(self, name)}")
-        if self.max_retries < 0:
-            raise ConfigError(f"max_retries must be >= 0, got {self.max_retries}")
-        if self.backoff_s < 0 or self.backoff_max_s < 0:
-            raise ConfigError("backoff_s and backoff_max_s must be >= 0")
-        if self.concurrency < 1:
-            raise ConfigError(f"concurrency must be >= 1, got {self.concurrency}")
-        if self.circuit_cooldown_s < 0:
-            raise ConfigError(f"circuit_cooldown_s must be >= 0, got {self.circuit_cooldown_s}")
-        if self.circuit_breaker < 0:
-            raise ConfigError(f"circuit_breaker must be >= 0 (0 disables it), got {self.circuit_breaker}")
-        if not 0.0 <= self.temperature <= 2.0:
-            raise ConfigError(f"temperature must be in [0, 2], got {self.temperature}")
-        if self.image_format not in ("png", "jpeg"):
-            raise ConfigError(f"image_format must be 'png' or 'jpeg', got {self.image_format!r}")
-
-    @property
-    def endpoint(self) -> str:
-        return self.base_url.rstrip("/") + "/chat/completions"
-
-    def resolved_api_key(self) -> str:
-        return self.api_key or os.environ.get(self.api_key_env, "")
-
-
-@dataclass(frozen=True)
-class ChatEndpointConfig:
-    """The endpoint fields the VLM narrator and the LLM perturber share (``narrate.*``, ``search.*``).
-
-    Stage configs inherit these two fields rather than nest them, so their flags stay
-    ``--narrate.endpoint`` / ``--search.model`` and the run snapshot keeps its flat keys.
-    """
-
-    endpoint: str = ""
-    """The OpenAI-compatible endpoint root, e.g. http://127.0.0.1:8000/v1 (vlm narrator / llm perturber only)."""
-    model: str = "default"
-    """The model name the server expects (vlm narrator / llm perturber only)."""
-
-    def chat_config(self) -> ChatConfig:
-        """The ``ChatConfig`` of this endpoint, with the client's default timeouts and retries."""
-        return ChatConfig(base_url=self.endpoint, model=self.model)
-
-
-# ----------------------------------------------------------------------------------------------
-# Messages
-
-
-def encode_image(image: np.ndarray | bytes, image_format: str = "png") -> str:
-    """A data URL for one image: (H, W, 3) uint8 RGB array, or already-encoded PNG/JPEG bytes."""
-    if isinstance(image, (bytes, bytearray)):
-        data = bytes(image)
-        mime = "image/png" if data[:8] == b"\x89PNG\r\n\x1a\n" else "image/jpeg"
-    else:
-        from PIL import Image
-
-        array = np.asarray(image)
-        if array.dtype != np.uint8 or array.ndim != 3 or array.shape[-1] != 3:
-            raise VlasteerError(
-                f"an image for the chat endpoint must be (H, W, 3) uint8 RGB, got {array.dtype} {array.shape}"
-            )
-        buffer = io.BytesIO()
-        if image_format == "jpeg":
-            Image.fromarray(array).save(buffer, format="JPEG", quality=90)
-            mime = "image/jpeg"
-        else:
-            Image.fromarray(array).save(buffer, format="PNG")
-            mime = "image/png"
-        data = buffer.getvalue()
-    return f"data:{mime};base64,{base64.b64encode(data).decode('ascii')}"
-
-
-def user_message(
-    text: str, images: Iterable[np.ndarray | bytes] = (), *, image_format: str = "png"
-) -> Message:
-    """A user turn with text first, then each image as an ``image_url`` part."""
-    parts: list[dict[str, Any]] = [{"type": "text", "text": text}]
-    parts += [
-        {"type": "image_url", "image_url": {"url": encode_image(image, image_format)}} for image in images
-    ]
-    if len(parts) == 1:
-        return {"role": "user", "content": text}
-    return {"role": "user", "content": parts}
-
-
-def system_message(text: str) -> Message:
-    return {"role": "system", "content": text}
-
-
-def assistant_message(text: str) -> Message:
-    return {"role": "assistant", "content": text}
-
-
-# ----------------------------------------------------------------------------------------------
-# JSON in model replies
-
-_FENCE = re.compile(r"```(?:json|JSON)?\s*\n?(.*?)```", re.DOTALL)
-
-
-def extract_json(text: str) -> Any:
-    """The first JSON object or array in ``text``; ``ValueError`` saying why when there is none.
-
-    Models wrap JSON in code fences or add a sentence around it; both are tolerated. The value is
-    decoded from its first ``{`` or ``[`` with ``raw_decode``, so trailing chatter is ignored.
-    """
-    if not text or not text.strip():
-        raise ValueError("the reply is empty")
-    candidates = [m.group(1) for m in _FENCE.finditer(text)] + [text]
-    decoder = json.JSONDecoder()
-    first_error = ""
-    for candidate in candidates:
-        for start, char in enumerate(candidate):
-            if char not in "{[":
-                continue
-            try:
-                value, _ = decoder.raw_decode(candidate, start)
-            except json.JSONDecodeError as err:
-                first_error = first_error or f"invalid JSON ({err.msg} at character {err.pos})"
-                continue
-            return value
-    raise ValueError(first_error or "the reply contains no JSON object or array")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -495,3 +313,9 @@ def _content(payload: bytes, endpoint: str) -> str:
     if not isinstance(content, str):
         raise ChatError(f"chat endpoint {endpoint} returned non-text content: {_excerpt(payload)}")
     return content
+
+
+__all__ = [
+    "ChatClient",
+    "ChatError",
+]

@@ -30,14 +30,14 @@ from typing import Any
 
 import numpy as np
 
+from vlasteer.chat.chat_config import ChatConfig
+from vlasteer.chat.messages import Message
+from vlasteer.chat.messages import assistant_message
+from vlasteer.chat.messages import extract_json
+from vlasteer.chat.messages import system_message
+from vlasteer.chat.messages import user_message
 from vlasteer.chat.openai_chat import ChatClient
-from vlasteer.chat.openai_chat import ChatConfig
 from vlasteer.chat.openai_chat import ChatError
-from vlasteer.chat.openai_chat import Message
-from vlasteer.chat.openai_chat import assistant_message
-from vlasteer.chat.openai_chat import extract_json
-from vlasteer.chat.openai_chat import system_message
-from vlasteer.chat.openai_chat import user_message
 from vlasteer.errors import ConfigError
 from vlasteer.narrator import Narration
 from vlasteer.narrator import NarrationError

@@ -23,14 +23,14 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from dataclasses import field
 
+from vlasteer.chat.chat_config import ChatConfig
+from vlasteer.chat.messages import Message
+from vlasteer.chat.messages import assistant_message
+from vlasteer.chat.messages import extract_json
+from vlasteer.chat.messages import system_message
+from vlasteer.chat.messages import user_message
 from vlasteer.chat.openai_chat import ChatClient
-from vlasteer.chat.openai_chat import ChatConfig
 from vlasteer.chat.openai_chat import ChatError
-from vlasteer.chat.openai_chat import Message
-from vlasteer.chat.openai_chat import assistant_message
-from vlasteer.chat.openai_chat import extract_json
-from vlasteer.chat.openai_chat import system_message
-from vlasteer.chat.openai_chat import user_message
 from vlasteer.errors import ConfigError
 from vlasteer.perturber import LanguageSequence
 from vlasteer.perturber import PerturberError

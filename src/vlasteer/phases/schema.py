@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 from typing import Literal
 
-from vlasteer.chat.openai_chat import ChatEndpointConfig
+from vlasteer.chat.chat_config import ChatEndpointConfig
 from vlasteer.envs.registry import BENCHMARKS
 from vlasteer.envs.registry import LiberoEnvOptions
 from vlasteer.envs.registry import get_benchmark

@@ -12,7 +12,7 @@ from typing import Literal
 
 from vlasteer.calibration import FALLBACKS
 from vlasteer.calibration import METHODS as CALIBRATION_METHODS
-from vlasteer.chat.openai_chat import ChatEndpointConfig
+from vlasteer.chat.chat_config import ChatEndpointConfig
 from vlasteer.errors import ConfigError
 from vlasteer.errors import check_name
 from vlasteer.lfp_training import TrainConfig
