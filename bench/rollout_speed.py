@@ -345,7 +345,7 @@ def mix_jobs(cfg: BenchConfig, lfp_path: str) -> list:
     from vlasteer.phases.factories import builtin_vla
     from vlasteer.phases.factories import closed_loop
     from vlasteer.rollouts.executor import Job
-    from vlasteer.rollouts.rollout import RolloutConfig
+    from vlasteer.rollouts.rollout_config import RolloutConfig
 
     env = get_benchmark("tabletop").env_factory(cfg.mix_batch)
     rollout = RolloutConfig(max_steps=cfg.mix_max_steps, progress=False)
@@ -411,7 +411,7 @@ def executor_scaling(cfg: BenchConfig) -> dict[str, Any]:
 
     from vlasteer.rollouts.executor import make_executor
     from vlasteer.rollouts.packing import run_jobs
-    from vlasteer.rollouts.rollout import RolloutConfig
+    from vlasteer.rollouts.rollout_config import RolloutConfig
 
     with tempfile.TemporaryDirectory() as tmp:
         lfp_path = cfg.mix_lfp

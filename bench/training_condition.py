@@ -45,7 +45,7 @@ from vlasteer.phases.rundir import RunDir
 from vlasteer.phases.rundir import stage_seed
 from vlasteer.phases.snapshot import load_snapshot
 from vlasteer.rollouts.executor import Job
-from vlasteer.rollouts.rollout import RolloutConfig
+from vlasteer.rollouts.rollout_config import RolloutConfig
 from vlasteer.stats.paired import paired_difference
 from vlasteer.stats.paired import verdict
 

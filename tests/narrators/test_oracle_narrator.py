@@ -96,7 +96,7 @@ def test_episode_validation_and_unique_ids():
 
 
 def test_episode_from_rollout_result():
-    class Result:  # the fields of rollout.EpisodeResult that narration reads
+    class Result:  # the fields of episode_results.EpisodeResult that narration reads
         spec = EpisodeSpec(task="cube_sort", seed=4)
         instruction = "put the green cube in the blue basket and the red cube in the orange basket"
         frames = np.zeros((2, 4, 4, 3), np.uint8)

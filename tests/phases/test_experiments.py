@@ -24,7 +24,7 @@ from vlasteer.phases.rundir import RunDir
 from vlasteer.results import Cell
 from vlasteer.results import Episodes
 from vlasteer.results import load_experiments
-from vlasteer.rollouts.rollout import EpisodeResult
+from vlasteer.rollouts.episode_results import EpisodeResult
 
 METHODS = ("vla", "rft", "cp", "nr")
 

@@ -8,7 +8,7 @@ import pytest
 from vlasteer.environment import EpisodeSpec
 from vlasteer.phases.rft import d_rft_rows
 from vlasteer.phases.rft import sequence_digest
-from vlasteer.rollouts.rollout import EpisodeResult
+from vlasteer.rollouts.episode_results import EpisodeResult
 from vlasteer.rollouts.store import EpisodeStore
 
 H = 2  # replan steps: prompt r covers control steps r*H .. r*H + H - 1

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from vlasteer.environment import EpisodeSpec
 from vlasteer.phases.search import choose_seed_rollout
-from vlasteer.rollouts.rollout import EpisodeResult
+from vlasteer.rollouts.episode_results import EpisodeResult
 
 
 def _result(seed: int, success: bool, error: str | None = None) -> EpisodeResult:

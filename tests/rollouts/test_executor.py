@@ -250,9 +250,9 @@ def test_bad_executor_config_is_explained():
 
 def test_rollouts_over_an_openpi_server_match_in_process_and_stop_when_it_goes_down():
     # remote workers talk to a VLA server by URL: a loopback server stands in for the GPU machine
-    from vlasteer.rollouts.rollout import RolloutConfig
     from vlasteer.rollouts.rollout import VLAUnavailableError
     from vlasteer.rollouts.rollout import run_episodes
+    from vlasteer.rollouts.rollout_config import RolloutConfig
     from vlasteer.vlas import openpi
 
     specs = point_specs(8)

@@ -9,12 +9,12 @@ import pytest
 
 from vlasteer.environment import EpisodeSpec
 from vlasteer.errors import ConfigError
+from vlasteer.rollouts.episode_results import format_summary
+from vlasteer.rollouts.episode_results import summarize
 from vlasteer.rollouts.language_sources import TaskInstruction
-from vlasteer.rollouts.rollout import RolloutConfig
-from vlasteer.rollouts.rollout import format_summary
 from vlasteer.rollouts.rollout import noise_seed
 from vlasteer.rollouts.rollout import run_episodes
-from vlasteer.rollouts.rollout import summarize
+from vlasteer.rollouts.rollout_config import RolloutConfig
 from vlasteer.testing.fakes import PointReachEnv
 from vlasteer.testing.fakes import PromptedPointVLA
 from vlasteer.testing.fakes import point_specs

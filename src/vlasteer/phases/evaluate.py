@@ -110,7 +110,7 @@ def rollouts(run: RunDir, reuse: bool = True) -> tuple[dict[tuple[str, str, str,
     """(method, condition, perturbation, task) -> results for every planned job, and per key the number of
     gate-refused episodes taken from the VLA's (``reuse=False`` reruns them, as the stage did before)."""
     from vlasteer.rollouts.executor import Job
-    from vlasteer.rollouts.rollout import RolloutConfig
+    from vlasteer.rollouts.rollout_config import RolloutConfig
 
     c, e = run.config, run.config.evaluate
     first = stage_seed("evaluate", c.seed, c.seed_block)

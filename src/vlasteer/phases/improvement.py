@@ -61,7 +61,7 @@ def paired_delta(
     from vlasteer.phases.factories import closed_loop
     from vlasteer.rollouts.executor import Job
     from vlasteer.rollouts.language_sources import TaskInstruction
-    from vlasteer.rollouts.rollout import RolloutConfig
+    from vlasteer.rollouts.rollout_config import RolloutConfig
 
     c = run.config
     rft = str(require(run.checkpoint("rft"), "rft"))

@@ -33,7 +33,7 @@ from vlasteer.phases.rundir import stage_seed
 def exp_jobs(run: RunDir) -> list:
     from vlasteer.rollouts.executor import Job
     from vlasteer.rollouts.language_sources import TaskInstruction
-    from vlasteer.rollouts.rollout import RolloutConfig
+    from vlasteer.rollouts.rollout_config import RolloutConfig
 
     c = run.config
     first = stage_seed("exp", c.seed, c.seed_block)

@@ -52,7 +52,7 @@ def round_jobs(run: RunDir, r: int, driver: Path) -> list:
     """Round r's closed-loop rollouts of the LFP at ``driver`` (π^SFT_{r-1}), one job per training task."""
     from vlasteer.phases.factories import closed_loop
     from vlasteer.rollouts.executor import Job
-    from vlasteer.rollouts.rollout import RolloutConfig
+    from vlasteer.rollouts.rollout_config import RolloutConfig
 
     c = run.config
     first = stage_seed("exp", c.seed, c.seed_block) + r * ROUND_SEEDS

@@ -66,7 +66,7 @@ def collect(run: RunDir, prefix: str = "rft") -> dict:
     from vlasteer.language_dataset import LanguageDataset
     from vlasteer.rollouts.executor import Job
     from vlasteer.rollouts.language_sources import OpenLoopSequence
-    from vlasteer.rollouts.rollout import RolloutConfig
+    from vlasteer.rollouts.rollout_config import RolloutConfig
 
     c = run.config
     results = json.loads(require(run.path("search", "results.json"), "search").read_text())

@@ -81,7 +81,7 @@ def seed_sequences(run: RunDir, pairs: list[tuple[str, str]]) -> dict[tuple[str,
     """
     from vlasteer.phases.factories import closed_loop
     from vlasteer.rollouts.executor import Job
-    from vlasteer.rollouts.rollout import RolloutConfig
+    from vlasteer.rollouts.rollout_config import RolloutConfig
 
     c = run.config
     sft = str(require(run.checkpoint("sft"), "sft"))
@@ -165,7 +165,7 @@ def _pull_job(
     from vlasteer.rollouts.executor import Job
     from vlasteer.rollouts.language_sources import OpenLoopSequence
     from vlasteer.rollouts.language_sources import TaskInstruction
-    from vlasteer.rollouts.rollout import RolloutConfig
+    from vlasteer.rollouts.rollout_config import RolloutConfig
 
     condition, perturbation = parse_context(context)
     base_seed = stage_seed("search", run.config.seed, run.config.seed_block)

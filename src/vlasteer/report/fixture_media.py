@@ -31,7 +31,7 @@ def _frames(rng: np.random.Generator, steps: int, success: bool, size: int = 64)
 def write_media(run_dir: Path, rng: np.random.Generator) -> None:
     """A small episode store: base and steered episodes of the same specs, one of them refused."""
     from vlasteer.environment import EpisodeSpec
-    from vlasteer.rollouts.rollout import EpisodeResult
+    from vlasteer.rollouts.episode_results import EpisodeResult
     from vlasteer.rollouts.store import EpisodeStore
 
     cases = [  # (task, seed, base success, steered success, gate)

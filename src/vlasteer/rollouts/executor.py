@@ -35,10 +35,10 @@ from vlasteer.environment import EpisodeSpec
 from vlasteer.environment import VecEnv
 from vlasteer.errors import ConfigError
 from vlasteer.errors import VlasteerError
+from vlasteer.rollouts.episode_results import EpisodeResult
 from vlasteer.rollouts.language_sources import LanguageSource
-from vlasteer.rollouts.rollout import EpisodeResult
-from vlasteer.rollouts.rollout import RolloutConfig
 from vlasteer.rollouts.rollout import run_episodes
+from vlasteer.rollouts.rollout_config import RolloutConfig
 from vlasteer.vla import VLA
 
 

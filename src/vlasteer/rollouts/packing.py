@@ -17,10 +17,10 @@ from dataclasses import dataclass
 from typing import Any
 
 from vlasteer.errors import ConfigError
+from vlasteer.rollouts.episode_results import EpisodeResult
 from vlasteer.rollouts.executor import Executor
 from vlasteer.rollouts.executor import Job
 from vlasteer.rollouts.language_sources import LanguageSource
-from vlasteer.rollouts.rollout import EpisodeResult
 
 
 def shard(job: Job, shard_size: int) -> list[Job]:

@@ -16,6 +16,9 @@ slot, its batch, or the executor that ran it.
 Infrastructure faults (``VLAError``, ``LanguageSourceError``, timeouts, NaN/inf actions, simulator
 exceptions) never count as task failures: the episode is retried up to ``max_attempts`` times and,
 if it still fails, returned with ``error`` set. ``VlasteerError`` (bad input) is raised, not recorded.
+
+The engine's settings, ``RolloutConfig``, are in ``rollout_config.py``; what it returns, ``EpisodeResult``,
+and the success-rate summaries over results (``summarize``, ``format_summary``) in ``episode_results.py``.
 """
 
 from __future__ import annotations
@@ -23,12 +26,10 @@ from __future__ import annotations
 import collections
 import dataclasses
 import hashlib
-import math
 import sys
 import time
 from collections.abc import Callable
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -37,104 +38,14 @@ from vlasteer.environment import SubtaskOracle
 from vlasteer.environment import VecEnv
 from vlasteer.errors import ConfigError
 from vlasteer.errors import VlasteerError
+from vlasteer.rollouts.episode_results import EpisodeResult
+from vlasteer.rollouts.episode_results import format_summary
 from vlasteer.rollouts.language_sources import LanguageSource
 from vlasteer.rollouts.language_sources import LanguageSourceError
 from vlasteer.rollouts.language_sources import rows
+from vlasteer.rollouts.rollout_config import RolloutConfig
 from vlasteer.vla import VLA
 from vlasteer.vla import VLAError
-
-
-@dataclass(frozen=True)
-class RolloutConfig:
-    """How episodes are rolled out; every field has a default that reads the rest from the VLA and env."""
-
-    replan_steps: int | None = None
-    """h: actions executed per chunk before replanning; None = the VLA's ``metadata.replan_steps``."""
-    max_steps: int | None = None
-    """Cut episodes off after this many control steps; None = each env slot's ``info.max_steps``."""
-    max_attempts: int = 3
-    """Attempts per episode when infrastructure faults occur (1 = no retry)."""
-    max_consecutive_vla_failures: int = 10
-    """Stop the run (``VLAUnavailableError``) after this many VLA calls in a row fail: the server is down,
-    and recording every remaining episode as an error would help nobody. Finished episodes are kept."""
-    record_frames: bool = False
-    """Keep the agent-view frame of every replan step (uint8) in ``EpisodeResult.frames``."""
-    frame_key: str = "agent_image"
-    """Observation key recorded as frames."""
-    record_steps: bool = False
-    """Keep per-step observations and executed actions (``EpisodeResult.steps``), e.g. for LeRobot export.
-    This renders every step, not only at replans, so it is slower."""
-    record_subtasks: bool | None = None
-    """Record ``env.current_subtask()`` at each replan step; None = when the env is a ``SubtaskOracle``."""
-    align_replans: bool = True
-    """Delay a refill by up to h - 1 steps so every slot replans on the same steps (bigger VLA batches)."""
-    rng_seed: int = 0
-    """Mixed into every VLA noise seed: two runs with different ``rng_seed`` sample different noise."""
-    progress: bool = True
-    """Show a tqdm bar: episodes done/total, success so far, errors, episodes/s, ETA."""
-    summary: bool = True
-    """With ``progress``: print a one-screen summary (success ± s.e. per task, errors) to stderr at the end."""
-    summary_by: tuple[str, ...] = ("task",)
-    """Spec fields the summary groups by (any of task, condition, perturbation)."""
-
-    def __post_init__(self) -> None:
-        if self.replan_steps is not None and self.replan_steps < 1:
-            raise ConfigError(
-                f"replan_steps must be >= 1 (or None to use the VLA's), got {self.replan_steps}"
-            )
-        if self.max_steps is not None and self.max_steps < 1:
-            raise ConfigError(f"max_steps must be >= 1 (or None to use the env's), got {self.max_steps}")
-        if self.max_attempts < 1:
-            raise ConfigError(f"max_attempts must be >= 1, got {self.max_attempts}")
-        if self.max_consecutive_vla_failures < 1:
-            raise ConfigError(
-                f"max_consecutive_vla_failures must be >= 1, got {self.max_consecutive_vla_failures}"
-            )
-
-
-@dataclass
-class EpisodeResult:
-    """One finished episode (the final attempt; earlier faulted attempts are listed in ``faults``)."""
-
-    index: int
-    """Position of the spec in the ``specs`` given to ``run_episodes``."""
-    spec: EpisodeSpec
-    instruction: str
-    """The task instruction under the spec's semantic perturbation (what the base VLA is told)."""
-    success: bool
-    """The task's success predicate held; always False when ``error`` is set (and such episodes are excluded from rates)."""
-    length: int
-    """Control steps executed, wait steps excluded."""
-    prompts: list[str]
-    """The prompt given to the VLA at every replan step."""
-    vla_ms: list[float]
-    """Per replan step: wall time of the (batched) VLA call that produced the chunk."""
-    lfp_ms: list[float]
-    """Per replan step: wall time of the language source call (LFP and gate)."""
-    env_ms: list[float]
-    """Per replan step: wall time of the observe call plus the env steps that executed the chunk."""
-    error: str | None = None
-    """None, or the cause of the infrastructure fault that ended the last attempt."""
-    attempts: int = 1
-    faults: list[str] = dataclasses.field(default_factory=list)
-    """The causes of every faulted attempt, in order (the last one equals ``error`` when it is set)."""
-    gate: bool | None = None
-    """``Steered`` only: True when the gate chose to steer."""
-    psi: float | None = None
-    """``Steered`` only: the improvement score ψ(o_0, task) behind the decision, when the gate exposes it."""
-    subtasks: list[str] | None = None
-    """Per replan step: the simulator's ground-truth subtask, when recorded."""
-    replan_steps: int = 0
-    """h used for this episode (prompt r covers control steps r*h .. r*h + h - 1)."""
-    frames: np.ndarray | None = None
-    """(R, S, S, 3) uint8: the agent view at each replan step, when ``record_frames``."""
-    steps: dict[str, np.ndarray] | None = None
-    """When ``record_steps``: observation keys (T, ...) before each action, and ``action`` (T, A) executed (clipped)."""
-
-    @property
-    def ok(self) -> bool:
-        """Completed without an infrastructure fault (counts towards success rates)."""
-        return self.error is None
 
 
 class VLAUnavailableError(VlasteerError):
@@ -539,67 +450,3 @@ class _Engine:
                 s.frames.append(np.array(obs[self.cfg.frame_key][k]))
             s.chunk = chunks[k]
             s.pos = 0
-
-
-# -- summaries -----------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class GroupSummary:
-    key: tuple[str, ...]
-    episodes: int
-    """Completed episodes (errors excluded)."""
-    successes: int
-    errors: int
-    mean_success_length: float
-
-    @property
-    def rate(self) -> float:
-        return self.successes / self.episodes if self.episodes else math.nan
-
-    @property
-    def stderr(self) -> float:
-        n = self.episodes
-        return math.sqrt(self.rate * (1 - self.rate) / n) if n else math.nan
-
-
-def summarize(results: Sequence[EpisodeResult], by: Sequence[str] = ("task",)) -> list[GroupSummary]:
-    """Success rate ± binomial standard error per group of spec fields; errored episodes are only counted as errors."""
-    groups: dict[tuple[str, ...], list[EpisodeResult]] = {}
-    for r in results:
-        groups.setdefault(tuple(str(getattr(r.spec, f)) for f in by), []).append(r)
-    out = []
-    for key in sorted(groups):
-        rs = groups[key]
-        ok = [r for r in rs if r.ok]
-        wins = [r.length for r in ok if r.success]
-        out.append(
-            GroupSummary(
-                key, len(ok), len(wins), len(rs) - len(ok), float(np.mean(wins)) if wins else math.nan
-            )
-        )
-    return out
-
-
-def format_summary(results: Sequence[EpisodeResult], by: Sequence[str] = ("task",)) -> str:
-    """A one-screen table: per group success ± s.e., episodes, errors, mean successful length; then totals."""
-    rows = summarize(results, by)
-    head = " / ".join(by)
-    width = max([len(head), *(len(" / ".join(r.key)) for r in rows)])
-    lines = [f"{head:<{width}}  success ± s.e.   n     errors  len(success)"]
-
-    def line(name: str, g: GroupSummary) -> str:
-        rate = f"{g.rate:6.3f} ± {g.stderr:5.3f}" if g.episodes else f"{'-':>6}   {'-':>5}"
-        length = f"{g.mean_success_length:8.1f}" if g.successes else f"{'-':>8}"
-        return f"{name:<{width}}  {rate}  {g.episodes:<5} {g.errors:<7} {length}"
-
-    lines += [line(" / ".join(r.key), r) for r in rows]
-    total = summarize(results, by=())
-    if total:
-        lines.append(line("all", total[0]))
-    faulted = [r for r in results if not r.ok]
-    if faulted:
-        lines.append(
-            f"{len(faulted)} episode(s) ended in infrastructure errors (excluded from rates); first: {faulted[0].error}"
-        )
-    return "\n".join(lines)

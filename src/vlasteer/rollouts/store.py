@@ -34,7 +34,7 @@ import numpy as np
 
 from vlasteer.environment import EpisodeSpec
 from vlasteer.errors import VlasteerError
-from vlasteer.rollouts.rollout import EpisodeResult
+from vlasteer.rollouts.episode_results import EpisodeResult
 
 FORMAT = "vlasteer-episode-store"
 VERSION = 1

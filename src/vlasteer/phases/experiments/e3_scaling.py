@@ -196,7 +196,7 @@ def rollouts(run: RunDir) -> dict[tuple[str, int, str, str], list[Any]]:
     from vlasteer.phases.factories import closed_loop
     from vlasteer.rollouts.executor import Job
     from vlasteer.rollouts.language_sources import TaskInstruction
-    from vlasteer.rollouts.rollout import RolloutConfig
+    from vlasteer.rollouts.rollout_config import RolloutConfig
 
     c, e = run.config, run.config.evaluate
     check_sizes(run)

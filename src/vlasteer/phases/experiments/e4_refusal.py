@@ -287,7 +287,7 @@ def base_rollouts(run: RunDir, main) -> dict[tuple[str, str, str], list]:
     seeds, the base arm of E4's Δ̂ (stored as ``eval/e4_base/...``)."""
     from vlasteer.rollouts.executor import Job
     from vlasteer.rollouts.language_sources import TaskInstruction
-    from vlasteer.rollouts.rollout import RolloutConfig
+    from vlasteer.rollouts.rollout_config import RolloutConfig
 
     c, e = run.config, run.config.evaluate
     first = stage_seed("evaluate", c.seed, c.seed_block) + BASE_OFFSET

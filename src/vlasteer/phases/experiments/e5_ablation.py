@@ -47,7 +47,7 @@ def experiment_e5(run: RunDir) -> Experiment:
     from vlasteer.rollouts.executor import Job
     from vlasteer.rollouts.language_sources import OpenLoopSequence
     from vlasteer.rollouts.language_sources import TaskInstruction
-    from vlasteer.rollouts.rollout import RolloutConfig
+    from vlasteer.rollouts.rollout_config import RolloutConfig
 
     t0 = time.perf_counter()
     c, e = run.config, run.config.evaluate

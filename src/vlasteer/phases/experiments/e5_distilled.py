@@ -243,7 +243,7 @@ def evaluate_distilled(
     ran already come from the store.
     """
     from vlasteer.rollouts.executor import Job
-    from vlasteer.rollouts.rollout import RolloutConfig
+    from vlasteer.rollouts.rollout_config import RolloutConfig
 
     c, e = run.config, run.config.evaluate
     first = stage_seed("evaluate", c.seed, c.seed_block)
