@@ -66,7 +66,7 @@ logger = logging.getLogger(__name__)
 
 
 def _connect_options() -> dict[str, Any]:
-    # Keyword arguments that only some websockets versions know (as in vlas/openpi/client.py).
+    # Keyword arguments that only some websockets versions know (as in vlas/openpi/connection.py).
     params = inspect.signature(websockets.sync.client.connect).parameters
     options: dict[str, Any] = {}
     if "proxy" in params:  # a loopback or LAN policy server must not go through HTTP_PROXY

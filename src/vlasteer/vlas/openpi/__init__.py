@@ -1,7 +1,8 @@
 """The openpi backend: talk to any openpi policy server, and serve any VLA the same way.
 
 - ``OpenPIVLA`` (``client.py``): a ``vlasteer.vla.VLA`` backed by an openpi websocket server, with
-  timeouts, bounded reconnects and a pool of connections for batches.
+  timeouts, bounded reconnects and a pool of connections for batches; its config ``OpenPIClientConfig``
+  is in ``client_config.py``, one pooled websocket and the checks on its replies in ``connection.py``.
 - ``PolicyServer`` (``server.py``): serves any ``VLA`` over the same protocol (``vlasteer serve-vla``).
 - ``adapters.py``: LIBERO, DROID and tabletop observation mappings, each with a ``make_example()``.
 - ``protocol.py``: what travels on the wire, and the ``/healthz`` check.
@@ -17,9 +18,9 @@ from vlasteer.vlas.openpi.adapters import get_adapter
 from vlasteer.vlas.openpi.adapters import make_droid_example
 from vlasteer.vlas.openpi.adapters import make_libero_example
 from vlasteer.vlas.openpi.adapters import make_tabletop_example
-from vlasteer.vlas.openpi.client import OpenPIClientConfig
 from vlasteer.vlas.openpi.client import OpenPIVLA
 from vlasteer.vlas.openpi.client import connect
+from vlasteer.vlas.openpi.client_config import OpenPIClientConfig
 from vlasteer.vlas.openpi.protocol import check_health
 from vlasteer.vlas.openpi.server import PolicyServer
 

@@ -22,24 +22,21 @@ the server side.
 H and A come from the server: its metadata (``action_horizon``, ``action_dim``) when it states
 them (ours does), otherwise one probe request with the adapter's ``make_example()`` observation
 (openpi's pi0.5 servers send no action shape in their metadata). They are never hard-coded.
+
+The config is ``OpenPIClientConfig`` in ``client_config.py``; one websocket of the pool, with its
+bounded reconnects and the checks on each reply, is ``_Connection`` in ``connection.py``.
 """
 
 from __future__ import annotations
 
 import concurrent.futures
-import contextlib
-import inspect
-import logging
 import queue
 import threading
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import websockets
-import websockets.sync.client
 
 from vlasteer.environment import Observation
 from vlasteer.errors import ConfigError
@@ -47,234 +44,18 @@ from vlasteer.errors import VlasteerError
 from vlasteer.vla import VLAError
 from vlasteer.vla import VLAMetadata
 from vlasteer.vlas.openpi import protocol
-from vlasteer.vlas.openpi.adapters import ADAPTERS
 from vlasteer.vlas.openpi.adapters import ObservationAdapter
 from vlasteer.vlas.openpi.adapters import Request
 from vlasteer.vlas.openpi.adapters import batch_size_of
 from vlasteer.vlas.openpi.adapters import get_adapter
-
-logger = logging.getLogger(__name__)
+from vlasteer.vlas.openpi.client_config import OpenPIClientConfig
+from vlasteer.vlas.openpi.connection import _Connection
 
 _PROBE_PROMPT = "do nothing"
 
 
-def _connect_options() -> dict[str, Any]:
-    # Keyword arguments that only some websockets versions (>= 13 supported) know.
-    params = inspect.signature(websockets.sync.client.connect).parameters
-    options: dict[str, Any] = {}
-    if "proxy" in params:  # 15+: a loopback or LAN policy server must not go through HTTP_PROXY
-        options["proxy"] = None
-    if "legacy" in params:  # 17+: a plain connection object, without the deprecation warning
-        options["legacy"] = True
-    return options
-
-
-_CONNECT_OPTIONS = _connect_options()
-
-
-@dataclass(frozen=True)
-class OpenPIClientConfig:
-    """How to reach an openpi policy server and what to send it."""
-
-    url: str = "ws://127.0.0.1:8000"
-    """Server address: ``ws://host:port``, ``host:port`` or ``http://host:port``."""
-    adapter: str = "libero"
-    """Observation adapter: ``libero``, ``droid`` or ``tabletop`` (for ``vlasteer serve-vla``)."""
-    api_key: str | None = None
-    """Sent as ``Authorization: Api-Key <key>`` when set."""
-    connect_timeout_s: float = 10.0
-    """Seconds to open a connection and receive the metadata frame."""
-    request_timeout_s: float = 30.0
-    """Seconds to wait for each reply (pi0.5 on a GPU answers in about 0.1 s)."""
-    max_reconnects: int = 3
-    """Connection attempts after the first one fails or drops, before giving up."""
-    reconnect_backoff_s: float = 0.25
-    """First wait between attempts; doubles each time."""
-    num_connections: int = 4
-    """Websockets in the pool: how many of a batch's requests are in flight at once."""
-    replan_steps: int | None = None
-    """h; None takes the server's ``replan_steps``, else the adapter's (LIBERO 5, DROID 8)."""
-    send_noise_seeds: bool | None = None
-    """Send each row's noise seed as ``noise_seed``; None = when the server's metadata says it takes them (``serve-vla`` does)."""
-
-    def __post_init__(self) -> None:
-        protocol.ws_url(self.url)  # raises ConfigError naming the problem
-        if self.adapter not in ADAPTERS:
-            get_adapter(self.adapter)  # did-you-mean error
-        for name in ("connect_timeout_s", "request_timeout_s"):
-            if not getattr(self, name) > 0:
-                raise ConfigError(f"{name} must be positive seconds, got {getattr(self, name)}")
-        if self.max_reconnects < 0:
-            raise ConfigError(f"max_reconnects must be >= 0, got {self.max_reconnects}")
-        if self.reconnect_backoff_s < 0:
-            raise ConfigError(f"reconnect_backoff_s must be >= 0, got {self.reconnect_backoff_s}")
-        if self.num_connections < 1:
-            raise ConfigError(f"num_connections must be at least 1, got {self.num_connections}")
-        if self.replan_steps is not None and self.replan_steps < 1:
-            raise ConfigError(
-                f"replan_steps must be at least 1 (or None for the server's), got {self.replan_steps}"
-            )
-
-
 class _AbortedError(Exception):
     """A batch's request skipped because another request of the same batch already failed."""
-
-
-class _Connection:
-    """One websocket to the server, opened lazily and reopened after a drop."""
-
-    def __init__(self, client: OpenPIVLA) -> None:
-        self._client = client
-        self.ws: websockets.sync.client.ClientConnection | None = None
-        self.metadata: dict[str, Any] | None = None
-
-    def close(self) -> None:
-        ws, self.ws = self.ws, None
-        if ws is not None:
-            # Closing a dead socket must never mask the fault we report.
-            with contextlib.suppress(Exception):
-                ws.close()
-
-    def _open_once(self) -> None:
-        cfg = self._client.config
-        ws = websockets.sync.client.connect(
-            self._client.url,
-            additional_headers=protocol.auth_header(cfg.api_key),
-            open_timeout=cfg.connect_timeout_s,
-            close_timeout=1.0,
-            **_CONNECT_OPTIONS,
-            **protocol.SOCKET_OPTIONS,
-        )
-        try:
-            first = ws.recv(timeout=cfg.connect_timeout_s)
-        except TimeoutError:
-            ws.close()
-            raise VLAError(
-                f"openpi server at {self._client.url} accepted the connection but sent no metadata within "
-                f"{cfg.connect_timeout_s} s (connect_timeout_s); is it an openpi policy server?"
-            ) from None
-        except websockets.ConnectionClosed as err:
-            raise ConnectionError(f"closed before sending metadata ({err})") from None
-        if isinstance(first, str):
-            ws.close()
-            raise VLAError(f"openpi server at {self._client.url} sent an error instead of metadata:\n{first}")
-        try:
-            metadata = protocol.unpackb(first)
-        except Exception as err:
-            ws.close()
-            raise VLAError(
-                f"openpi server at {self._client.url} sent metadata that is not msgpack-numpy ({err})"
-            ) from None
-        if not isinstance(metadata, dict):
-            ws.close()
-            raise VLAError(
-                f"openpi server at {self._client.url} sent metadata of type {type(metadata).__name__}; expected a dict"
-            )
-        self.ws, self.metadata = ws, metadata
-
-    def ensure_open(self) -> None:
-        """Connect, retrying with backoff; VLAError after ``1 + max_reconnects`` failed attempts."""
-        if self.ws is not None:
-            return
-        cfg = self._client.config
-        attempts = 1 + cfg.max_reconnects
-        delay = cfg.reconnect_backoff_s
-        last: Exception | None = None
-        for attempt in range(attempts):
-            if attempt:
-                time.sleep(delay)
-                delay *= 2
-            try:
-                self._open_once()
-                return
-            except websockets.InvalidStatus as err:
-                status = err.response.status_code
-                if status == 401:
-                    raise VLAError(
-                        f"openpi server at {self._client.url} rejected the API key (HTTP 401); "
-                        "pass the server's key as api_key (--api-key)"
-                    ) from None
-                last = err
-            except (OSError, websockets.InvalidHandshake, ConnectionError) as err:
-                last = err
-            if self._client.closed:
-                break
-        raise VLAError(
-            f"cannot reach openpi server at {self._client.url} after {attempts} attempt(s): "
-            f"{type(last).__name__}: {last}. Is the server running? Check with `curl {protocol.health_url(self._client.url)}`."
-        )
-
-    def request(self, payload: bytes) -> dict[str, Any]:
-        """Send one packed observation and return the decoded reply dict."""
-        cfg = self._client.config
-        for attempt in range(1 + cfg.max_reconnects):
-            self.ensure_open()
-            assert self.ws is not None
-            try:
-                self.ws.send(payload)
-                reply = self.ws.recv(timeout=cfg.request_timeout_s)
-            except TimeoutError:
-                # The late reply would be read as the answer to the next request: drop the socket.
-                self.close()
-                raise VLAError(
-                    f"openpi server at {self._client.url} sent no reply within {cfg.request_timeout_s} s "
-                    "(request_timeout_s); it is hung or overloaded"
-                ) from None
-            except websockets.ConnectionClosed as err:
-                text = _pending_text(self.ws)
-                self.close()
-                if text is not None:
-                    raise VLAError(f"openpi server at {self._client.url} raised an error:\n{text}") from None
-                if attempt == cfg.max_reconnects:
-                    raise VLAError(
-                        f"openpi server at {self._client.url} closed the connection during a request ({err}) "
-                        f"and {cfg.max_reconnects} reconnect(s) did not get an answer"
-                    ) from None
-                logger.warning("openpi server closed the connection (%s); reconnecting", err)
-                continue
-            if isinstance(reply, str):
-                self.close()  # the protocol: a text frame is a traceback, and a close follows
-                raise VLAError(f"openpi server at {self._client.url} raised an error:\n{reply}")
-            return _decode_reply(reply, self._client.url)
-        raise AssertionError("unreachable")
-
-
-def _pending_text(ws: Any) -> str | None:
-    """A traceback frame that arrived just before the close, if one is still buffered."""
-    try:
-        message = ws.recv(timeout=0)
-    except Exception:
-        return None
-    return message if isinstance(message, str) else None
-
-
-def _decode_reply(reply: bytes, url: str) -> dict[str, Any]:
-    try:
-        result = protocol.unpackb(reply)
-    except Exception as err:
-        raise VLAError(f"openpi server at {url} sent a reply that is not msgpack-numpy ({err})") from None
-    if not isinstance(result, dict):
-        raise VLAError(
-            f"openpi server at {url} sent a reply of type {type(result).__name__}; expected a dict with 'actions'"
-        )
-    if "actions" not in result:
-        raise VLAError(
-            f"openpi server at {url} sent a reply without 'actions'; its keys are {sorted(map(str, result))}"
-        )
-    try:
-        actions = np.asarray(result["actions"], dtype=np.float32)
-    except (TypeError, ValueError) as err:
-        raise VLAError(f"openpi server at {url} sent 'actions' that are not a numeric array: {err}") from None
-    if actions.ndim != 2 or 0 in actions.shape:
-        raise VLAError(
-            f"openpi server at {url} sent 'actions' of shape {actions.shape}; expected an (H, A) chunk"
-        )
-    if not np.isfinite(actions).all():
-        raise VLAError(
-            f"openpi server at {url} sent non-finite actions (NaN or inf) in a {actions.shape} chunk"
-        )
-    result["actions"] = actions
-    return result
 
 
 class OpenPIVLA:
