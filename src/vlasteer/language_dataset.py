@@ -19,6 +19,7 @@ import numpy as np
 from vlasteer.environment import Observation
 from vlasteer.errors import ConfigError
 from vlasteer.errors import VlasteerError
+from vlasteer.lfp_io import INITIAL_IMAGE
 from vlasteer.lfp_io import PREVIOUS_LINE
 from vlasteer.lfp_io import check_inputs
 from vlasteer.lfp_io import clean_line
@@ -32,7 +33,8 @@ class LanguageDataset:
     ``wrist_image`` (N,S,S,3) uint8, ``task`` (N,) unicode and ``target`` (N,) unicode; readable
     with ``numpy.load`` alone. ``episode`` and ``step`` (N,) int64 are optional provenance;
     ``state`` (N, D) float32 is the robot's proprioceptive state at each row and ``previous`` (N,) unicode
-    the line said at the step before, each for an LFP that reads it (``sft.proprio``, ``sft.history``).
+    the line said at the step before, and ``initial_image`` (N,S,S,3) uint8 the agent view at the row's
+    episode's first step, each for an LFP that reads it (``sft.proprio``, ``sft.history``, ``sft.initial_view``).
     """
 
     agent_image: np.ndarray
@@ -52,6 +54,9 @@ class LanguageDataset:
     previous: tuple[str, ...] | None = None
     """The line said at each row's previous replan step ("" at an episode's first), when known
     (``sft.history`` needs it): the narrator's label there for D_exp, what the LFP said for on-policy rows."""
+    initial_image: np.ndarray | None = None
+    """(N, S, S, 3) uint8 agent view at the first step of each row's episode, when recorded
+    (``sft.initial_view`` needs it)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "task", tuple(self.task))
@@ -77,6 +82,12 @@ class LanguageDataset:
                 if value.shape != (len(agent),):
                     raise VlasteerError(f"dataset {name} must have shape ({len(agent)},), got {value.shape}")
                 object.__setattr__(self, name, value)
+        if self.initial_image is not None:
+            initial = np.asarray(self.initial_image)
+            if initial.shape != agent.shape or initial.dtype != np.uint8:
+                raise VlasteerError(
+                    f"dataset initial_image must be {agent.shape} uint8 like agent_image, got {initial.dtype} {initial.shape}"
+                )
         if self.state is not None:
             state = np.asarray(self.state, dtype=np.float32)
             if state.ndim != 2 or len(state) != len(agent):
@@ -93,6 +104,8 @@ class LanguageDataset:
             obs["state"] = self.state[index]
         if self.previous is not None:
             obs[PREVIOUS_LINE] = np.array([self.previous[i] for i in index], dtype=np.str_)
+        if self.initial_image is not None:
+            obs[INITIAL_IMAGE] = self.initial_image[index]
         return obs
 
     def subset(self, index: Sequence[int] | np.ndarray) -> LanguageDataset:
@@ -106,6 +119,7 @@ class LanguageDataset:
             step=None if self.step is None else self.step[index],
             state=None if self.state is None else self.state[index],
             previous=None if self.previous is None else [self.previous[i] for i in index],
+            initial_image=None if self.initial_image is None else self.initial_image[index],
         )
 
     def fingerprint(self) -> str:
@@ -114,6 +128,8 @@ class LanguageDataset:
         h.update(repr((self.agent_image.shape, self.wrist_image.shape)).encode())
         if self.state is not None:  # datasets without a state keep the fingerprint they always had
             h.update(repr(self.state.shape).encode())
+        if self.initial_image is not None:  # and so do those without first views
+            h.update(b"initial" + repr(self.initial_image.shape).encode())
         for p in self.previous or ():
             h.update(p.encode() + b"\2")
         for task, target in zip(self.task, self.target, strict=True):
@@ -132,7 +148,7 @@ class LanguageDataset:
                 raise VlasteerError(f"dataset row {i} lacks {sorted(missing)}")
         optional = {
             name: np.array([r[name] for r in rows]) if all(name in r for r in rows) else None
-            for name in ("episode", "step", "state")
+            for name in ("episode", "step", "state", "initial_image")
         }
         if all("previous" in r for r in rows):
             optional["previous"] = [r["previous"] for r in rows]
@@ -148,7 +164,10 @@ class LanguageDataset:
     def concat(cls, parts: Sequence[LanguageDataset]) -> LanguageDataset:
         if not parts:
             raise VlasteerError("nothing to concatenate")
-        keep = {n: all(getattr(p, n) is not None for p in parts) for n in ("episode", "step", "state")}
+        keep = {
+            n: all(getattr(p, n) is not None for p in parts)
+            for n in ("episode", "step", "state", "initial_image")
+        }
         if keep["state"] and len({p.state.shape[1] for p in parts}) > 1:
             raise VlasteerError(
                 f"cannot concatenate datasets of state lengths {[p.state.shape[1] for p in parts]}"
@@ -176,7 +195,7 @@ class LanguageDataset:
             "task": np.array(self.task, dtype=np.str_),
             "target": np.array(self.target, dtype=np.str_),
         }
-        for name in ("episode", "step", "state"):
+        for name in ("episode", "step", "state", "initial_image"):
             if getattr(self, name) is not None:
                 arrays[name] = getattr(self, name)
         if self.previous is not None:
@@ -208,6 +227,7 @@ class LanguageDataset:
                     step=z["step"] if "step" in z.files else None,
                     state=z["state"] if "state" in z.files else None,
                     previous=[str(p) for p in z["previous"]] if "previous" in z.files else None,
+                    initial_image=z["initial_image"] if "initial_image" in z.files else None,
                 )
         except (OSError, ValueError) as err:
             raise VlasteerError(f"cannot read language dataset {path}: {err}") from err

@@ -24,6 +24,10 @@ PREVIOUS_LINE = "previous_line"
 """Observation key of the line the language source gave at the episode's previous replan step, (B,)
 strings ("" at the first step). ``ClosedLoopLFP`` adds it; only an LFP trained with ``sft.history`` reads it,
 and one that does takes a missing key as the first step of an episode (the gate's o_0)."""
+INITIAL_IMAGE = "initial_agent_image"
+"""Observation key of the agent view at the episode's first replan step, (B, S, S, 3) uint8. ``ClosedLoopLFP``
+adds it; only an LFP trained with ``sft.initial_view`` reads it, and one that does takes a missing key as
+the first step of an episode (the current agent view is then the first one)."""
 
 
 def clean_line(text: str, max_chars: int = MAX_LINE_CHARS) -> str:

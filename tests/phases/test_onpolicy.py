@@ -207,3 +207,40 @@ def test_the_report_notes_each_lfp_setting_beyond_the_paper_that_a_run_turned_on
     assert all(n.startswith("Beyond the paper") for n in notes)
     assert "50%" in notes[1]
     assert "3 times" in notes[2]
+
+
+def test_with_initial_view_every_row_holds_its_episodes_first_view_and_every_lfp_reads_it(
+    tmp_path: Path,
+) -> None:
+    """``sft.initial_view``: each D_nar and round row carries the agent view of its episode's first replan step,
+    π^Base and every π^SFT read it, and the rounds' closed-loop rollouts (which hand it over) run."""
+    from vlasteer.errors import VlasteerError
+    from vlasteer.language_policy import load
+    from vlasteer.phases.narrate import collect_exp
+    from vlasteer.phases.narrate import narrate
+    from vlasteer.phases.rundir import open_run
+    from vlasteer.phases.sft import reads_initial_view
+    from vlasteer.phases.sft import run_sft
+
+    cfg = _tiny(tmp_path / "run", rounds=1)
+    run = open_run(dataclasses.replace(cfg, sft=dataclasses.replace(cfg.sft, initial_view=True)))
+    collect_exp(run)
+    narrate(run)
+    d_nar = LanguageDataset.load(run.dataset("nar"))
+    key = run.store.episodes("exp/cube_sort/viewpoint").sort_values("index").iloc[0]
+    first = d_nar.episode == d_nar.episode.min()
+    steps = run.store.load_steps(key["key"])
+    assert first.sum() > 1
+    for i in np.flatnonzero(first):
+        np.testing.assert_array_equal(d_nar.initial_image[i], steps["agent_image"][0])
+    run_sft(run)
+    for name in ("base", "sft_round0", "sft"):
+        assert load(run.checkpoint(name), device="cpu").config.initial_view is True, name
+    r1 = LanguageDataset.load(run.dataset("nar_round1"))
+    assert r1.initial_image is not None
+    assert len(r1) > len(d_nar)
+    with pytest.raises(ConfigError, match=r"sft\.initial_view is for the builtin LFP"):
+        SFTConfig(backend="qwen3vl", initial_view=True)
+    old = dataclasses.replace(d_nar, initial_image=None)
+    with pytest.raises(VlasteerError, match=r"first agent view.*rerun `vlasteer narrate`"):
+        reads_initial_view(run, old)

@@ -41,13 +41,15 @@ def new_policy(
     history: bool = False,
     history_dropout: float = 0.0,
     augment_shift: int = 0,
+    initial_view: bool = False,
 ) -> LanguagePolicy:
     """A freshly initialised LFP of ``backend``.
 
     ``state_dim`` > 0: the built-in LFP also reads a proprioceptive state of that length
     (``BuiltinLFPConfig.state_dim``); ``history``: it also reads the previous replan step's line
     (``BuiltinLFPConfig.history``); ``augment_shift``: it trains on randomly shifted views
-    (``BuiltinLFPConfig.augment_shift``). Qwen3-VL reads images and the task only and refuses all three.
+    (``BuiltinLFPConfig.augment_shift``); ``initial_view``: it also reads the episode's first agent view
+    (``BuiltinLFPConfig.initial_view``). Qwen3-VL reads images and the task only and refuses all four.
 
     ``vocabulary``: texts whose words the untrained policy can say. The built-in LFP's output layer
     scores only tokens it was trained on or given here (``lfps/builtin.py``); Qwen3-VL's is its
@@ -64,6 +66,7 @@ def new_policy(
             history=history,
             history_dropout=history_dropout,
             augment_shift=augment_shift,
+            initial_view=initial_view,
         )
         lfp = BuiltinLFP(cfg)
         if vocabulary:
@@ -73,10 +76,10 @@ def new_policy(
         from vlasteer.lfps.qwen3vl import Qwen3VLLFP
         from vlasteer.lfps.qwen3vl import Qwen3VLLFPConfig
 
-        if state_dim or history or augment_shift:
+        if state_dim or history or augment_shift or initial_view:
             raise ConfigError(
-                "the qwen3vl LFP reads images and the task only (as in the paper); set sft.proprio and "
-                "sft.history false and sft.augment_shift 0 for it"
+                "the qwen3vl LFP reads images and the task only (as in the paper); set sft.proprio, "
+                "sft.history and sft.initial_view false and sft.augment_shift 0 for it"
             )
         return Qwen3VLLFP(Qwen3VLLFPConfig(model=model, device=device, seed=seed))
     raise ConfigError(f"unknown LFP backend {backend!r}; use 'builtin' or 'qwen3vl'")
@@ -102,6 +105,7 @@ def train_lfp(
     history: bool = False,
     history_dropout: float = 0.0,
     augment_shift: int = 0,
+    initial_view: bool = False,
 ) -> TrainSummary:
     """Train an LFP on ``dataset`` into ``out``, resuming from ``out/train_state`` when a run was cut short.
 
@@ -132,6 +136,7 @@ def train_lfp(
             history=history,
             history_dropout=history_dropout,
             augment_shift=augment_shift,
+            initial_view=initial_view,
         )
     )
     summary = policy.train(dataset, train, checkpoint_dir=out / TRAIN_STATE, progress=progress)

@@ -126,6 +126,11 @@ class BuiltinLFPConfig:
     history_dropout: float = 0.0
     """In training, each row's previous line is hidden ([MASK]) with this probability, so the LFP cannot
     learn to repeat its last line instead of reading the images; inference always sees the line."""
+    initial_view: bool = False
+    """The LFP also reads the agent view at the episode's first replan step (``observations["initial_agent_image"]``,
+    the current view where absent), through the agent encoder, as 16 more prompt tokens; off (the default, as
+    in the paper) it reads the current observation only. ``sft.initial_view`` sets it (docs/lfp.md, "The first
+    view")."""
     augment_shift: int = 0
     """In training, each view is shifted by up to this many pixels in x and y (edge pixels repeated), a
     random shift per row (DrQ's augmentation); 0 (the default, as in the paper) trains on the frames as
@@ -371,7 +376,9 @@ class BuiltinLFP(TrainsWithFit):
         side = self._side(observations, len(tasks))
         if side.previous is not None and self.net.training and self.config.history_dropout:
             hide = (torch.rand(len(tasks)) < self.config.history_dropout).tolist()
-            side = Side(side.state, [None if h else x for h, x in zip(hide, side.previous, strict=True)])
+            side = Side(
+                side.state, [None if h else x for h, x in zip(hide, side.previous, strict=True)], side.initial
+            )
         prompt = self._memory(agent, wrist, tasks, side)
         tok = self.tokenizer
         ids = tok.encode([clean_line(t) for t in targets], self.config.max_target_tokens)
@@ -412,8 +419,15 @@ class BuiltinLFP(TrainsWithFit):
         return mapped
 
     def _side(self, observations: Observation, n: int) -> Side:
-        """What the LFP reads besides the images and the task: the state and the previous line, where configured."""
-        return side_inputs(observations, n, state_dim=self.config.state_dim, history=self.config.history)
+        """What the LFP reads besides the images and the task: the state, the previous line and the first
+        view, where configured."""
+        return side_inputs(
+            observations,
+            n,
+            state_dim=self.config.state_dim,
+            history=self.config.history,
+            initial_view=self.config.initial_view,
+        )
 
     def _shared_memory(
         self, agent: np.ndarray, wrist: np.ndarray, tasks: list[str], side: Side | None = None
@@ -436,7 +450,7 @@ class BuiltinLFP(TrainsWithFit):
     def _memory(
         self, agent: np.ndarray, wrist: np.ndarray, tasks: list[str], side: Side | None = None
     ) -> Prompt:
-        side = side or Side(None, None)
+        side = side or Side(None, None, None)
         history = None
         if side.previous is not None:
             tok = self.tokenizer
@@ -464,4 +478,7 @@ class BuiltinLFP(TrainsWithFit):
             task_pad.to(self._device),
             None if side.state is None else torch.from_numpy(side.state).to(self._device),
             history,
+            None
+            if side.initial is None
+            else torch.from_numpy(np.ascontiguousarray(side.initial)).to(self._device),
         )

@@ -1,6 +1,6 @@
 """What the built-in LFP reads besides its two images and the task, validated: the robot's state
-(``BuiltinLFPConfig.state_dim``) and the previous replan step's line (``BuiltinLFPConfig.history``);
-and the digest of a row's inputs that lets ``generate`` reuse the gate's encoding of the same rows."""
+(``BuiltinLFPConfig.state_dim``), the previous replan step's line (``BuiltinLFPConfig.history``) and the
+episode's first agent view (``BuiltinLFPConfig.initial_view``); and the digest of a row's inputs that lets ``generate`` reuse the gate's encoding of the same rows."""
 
 from __future__ import annotations
 
@@ -12,13 +12,20 @@ import numpy as np
 
 from vlasteer.environment import Observation
 from vlasteer.errors import VlasteerError
+from vlasteer.lfp_io import INITIAL_IMAGE
 from vlasteer.lfp_io import PREVIOUS_LINE
 from vlasteer.lfp_io import clean_line
 
 
-def side_inputs(observations: Observation, n: int, *, state_dim: int, history: bool) -> Side:
-    """The state and previous lines of a batch of n rows, each None where the LFP does not read it."""
-    return Side(_state(observations, n, state_dim), _previous(observations, n, history))
+def side_inputs(
+    observations: Observation, n: int, *, state_dim: int, history: bool, initial_view: bool = False
+) -> Side:
+    """The state, previous lines and first views of a batch of n rows, each None where the LFP does not read it."""
+    return Side(
+        _state(observations, n, state_dim),
+        _previous(observations, n, history),
+        _initial(observations, n) if initial_view else None,
+    )
 
 
 @dataclass(frozen=True)
@@ -28,11 +35,15 @@ class Side:
     state: np.ndarray | None
     previous: list[str | None] | None
     """None for the batch when the LFP does not read it; a None line is one hidden in training."""
+    initial: np.ndarray | None = None
+    """(B, S, S, 3) uint8 agent view at each row's episode's first step, or None when the LFP does not
+    read it."""
 
     def rows(self, s: int, e: int) -> Side:
         return Side(
             None if self.state is None else self.state[s:e],
             None if self.previous is None else self.previous[s:e],
+            None if self.initial is None else self.initial[s:e],
         )
 
 
@@ -46,6 +57,8 @@ def row_keys(
         arrays = [agent[i], wrist[i]]
         if side is not None and side.state is not None:
             arrays.append(side.state[i])
+        if side is not None and side.initial is not None:
+            arrays.append(side.initial[i])
         for image in arrays:
             h.update(repr(image.shape).encode())
             h.update(np.ascontiguousarray(image).data)
@@ -68,6 +81,20 @@ def _previous(observations: Observation, n: int, history: bool) -> list[str] | N
             f"observations[{PREVIOUS_LINE!r}] must be ({n},) strings, one line per row; got {lines.dtype} {lines.shape}"
         )
     return [clean_line(x) for x in lines.tolist()]
+
+
+def _initial(observations: Observation, n: int) -> np.ndarray:
+    """(n, S, S, 3) uint8 first agent views; the current agent view where the key is absent (o_0 itself)."""
+    if INITIAL_IMAGE not in observations:
+        return np.asarray(observations["agent_image"])
+    initial = np.asarray(observations[INITIAL_IMAGE])
+    agent = np.asarray(observations["agent_image"])
+    if initial.shape != agent.shape or initial.dtype != np.uint8:
+        raise VlasteerError(
+            f"observations[{INITIAL_IMAGE!r}] must be {agent.shape} uint8 like agent_image (the episode's first "
+            f"agent view per row); got {initial.dtype} {initial.shape}"
+        )
+    return initial
 
 
 def _state(observations: Observation, n: int, dim: int) -> np.ndarray | None:

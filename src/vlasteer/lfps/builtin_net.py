@@ -33,6 +33,7 @@ class NetShape(Protocol):
     state_dim: int
     history: bool
     augment_shift: int
+    initial_view: bool
 
 
 class ViewEncoder(nn.Module):
@@ -118,6 +119,10 @@ class BuiltinNet(nn.Module):
             self.copy_query = nn.Linear(d, d)
             self.copy_key = nn.Linear(d, d)
             self.copy_gate = nn.Linear(2 * d, 1)
+        if cfg.initial_view:
+            # the episode's first agent view, through the agent encoder, as 16 more prompt tokens
+            # (``BuiltinLFPConfig.initial_view``); made last, so the other weights start as without it
+            self.initial_segment = nn.Parameter(torch.randn(d) * 0.02)
 
     def encode(
         self,
@@ -127,11 +132,13 @@ class BuiltinNet(nn.Module):
         task_pad: torch.Tensor,
         state: torch.Tensor | None = None,
         history: tuple[torch.Tensor, torch.Tensor] | None = None,
+        initial: torch.Tensor | None = None,
     ) -> Prompt:
-        """The prompt [agent tokens; wrist tokens; (state token;) (previous-line tokens;) task tokens].
+        """The prompt [agent tokens; wrist tokens; (first-view tokens;) (state token;) (previous-line tokens;)
+        task tokens].
 
-        ``state`` (B, state_dim) float32 and ``history`` (ids (B, Lh), padding (B, Lh)) are required when the
-        network was built with them and refused otherwise."""
+        ``state`` (B, state_dim) float32, ``history`` (ids (B, Lh), padding (B, Lh)) and ``initial`` (B, S, S, 3)
+        uint8 are required when the network was built with them and refused otherwise."""
         if (state is None) != (not hasattr(self, "state")):
             raise ValueError(
                 "a state is given to a network without a state token, or missing for one with it"
@@ -140,10 +147,18 @@ class BuiltinNet(nn.Module):
             raise ValueError(
                 "a previous line is given to a network without history tokens, or missing for one"
             )
+        if (initial is None) != (not hasattr(self, "initial_segment")):
+            raise ValueError(
+                "a first view is given to a network without first-view tokens, or missing for one with them"
+            )
         a = self.agent(agent) + self.segment.weight[0]
         w = self.wrist(wrist) + self.segment.weight[1]
         t = self.embed(task_ids) + self.task_pos[: task_ids.shape[1]] + self.segment.weight[2]
-        views = [a, w] if state is None else [a, w, (self.state(state) + self.state_segment)[:, None]]
+        views = [a, w]
+        if initial is not None:
+            views.append(self.agent(initial) + self.initial_segment)
+        if state is not None:
+            views.append((self.state(state) + self.state_segment)[:, None])
         n_img = sum(v.shape[1] for v in views)
         pads = [torch.zeros(a.shape[0], n_img, dtype=torch.bool, device=a.device)]
         if history is not None:

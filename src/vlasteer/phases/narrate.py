@@ -159,6 +159,7 @@ def narrate_jobs(
                 {
                     "agent_image": agent[t],
                     "wrist_image": wrist[t],
+                    "initial_image": agent[0],
                     "task": n.instruction,
                     "target": n.labels[t],
                     "episode": ids[n.episode_id],

@@ -168,6 +168,7 @@ def d_rft_rows(
                     {
                         "agent_image": agent[t],
                         "wrist_image": wrist[t],
+                        "initial_image": agent[0],
                         "task": row["instruction"],
                         "target": prompts[t],
                         "episode": len(per_pair) * 10_000 + k,

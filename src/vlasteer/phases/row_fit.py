@@ -26,7 +26,6 @@ import numpy as np
 
 from vlasteer.config import write_json
 from vlasteer.language_dataset import LanguageDataset
-from vlasteer.lfp_io import PREVIOUS_LINE
 
 BATCH = 256
 FIT_FILE = "sft_fit.json"
@@ -37,13 +36,10 @@ def said(lfp, data: LanguageDataset) -> np.ndarray:
     """The LFP's greedy line for every row of ``data``, in row order."""
     lines: list[str] = []
     for i in range(0, len(data), BATCH):
-        rows = slice(i, i + BATCH)
-        obs = {"agent_image": data.agent_image[rows], "wrist_image": data.wrist_image[rows]}
-        if data.state is not None:
-            obs["state"] = data.state[rows]
-        if data.previous is not None:  # an LFP trained with sft.history reads what was said the step before
-            obs[PREVIOUS_LINE] = np.asarray(data.previous[rows], dtype=object)
-        lines += lfp.generate(obs, list(data.task[rows]))
+        rows = np.arange(i, min(i + BATCH, len(data)))
+        # every input the dataset holds: the state, the previous line, the first view (each read only by an
+        # LFP trained with it)
+        lines += lfp.generate(data.observations(rows), [data.task[j] for j in rows])
     return np.asarray(lines, dtype=object)
 
 

@@ -125,6 +125,10 @@ class SFTConfig:
     augment_shift: int = 0
     """builtin only: π^SFT trains on views shifted at random by up to this many pixels
     (``BuiltinLFPConfig.augment_shift``). Beyond the paper (docs/lfp.md, "Random shifts and a cosine schedule")."""
+    initial_view: bool = False
+    """builtin only: the LFP also reads the agent view at the episode's first replan step, as 16 more prompt
+    tokens, so whether an object has left its start spot is a comparison of two views. Beyond the paper
+    (docs/lfp.md, "The first view")."""
     fit_target: float = 0.0
     """After the last round: while some task's open-loop fit on that round's training rows (greedy line ==
     label) is below this, fine-tune again with ``onpolicy_train`` (``phases/row_fit.py``). 0: off. Beyond
@@ -138,7 +142,7 @@ class SFTConfig:
             raise ConfigError(f"sft.history_dropout must be in [0, 1), got {self.history_dropout}")
         if self.augment_shift < 0:
             raise ConfigError(f"sft.augment_shift must be >= 0 pixels, got {self.augment_shift}")
-        for name in ("proprio", "history", "augment_shift"):
+        for name in ("proprio", "history", "augment_shift", "initial_view"):
             if getattr(self, name) and self.backend != "builtin":
                 raise ConfigError(
                     f"sft.{name} is for the builtin LFP; the qwen3vl LFP reads images and the task only"

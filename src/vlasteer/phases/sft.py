@@ -55,6 +55,7 @@ def ensure_base(run: RunDir) -> Path:
             history=reads_history(run, nar),
             history_dropout=c.sft.history_dropout,
             augment_shift=c.sft.augment_shift,
+            initial_view=reads_initial_view(run, nar),
         ).save(base)
     return base
 
@@ -79,6 +80,16 @@ def reads_history(run: RunDir, dataset) -> bool:
             "before datasets recorded it); delete it and rerun `vlasteer narrate`"
         )
     return run.config.sft.history
+
+
+def reads_initial_view(run: RunDir, dataset) -> bool:
+    """Whether the run's LFP reads the episode's first view (``sft.initial_view``); D_nar must hold them."""
+    if run.config.sft.initial_view and dataset.initial_image is None:
+        raise VlasteerError(
+            f"sft.initial_view needs each row's first agent view in D_nar, but {run.dataset('nar')} has none "
+            "(written before datasets recorded it); delete it and rerun `vlasteer narrate`"
+        )
+    return run.config.sft.initial_view
 
 
 def run_sft(run: RunDir) -> dict:
@@ -118,6 +129,7 @@ def run_sft(run: RunDir) -> dict:
             history=reads_history(run, dataset),
             history_dropout=c.sft.history_dropout,
             augment_shift=c.sft.augment_shift,
+            initial_view=reads_initial_view(run, dataset),
         )
 
     history = run_rounds(run, load_run_dataset(run.root, "nar"), train_round0=train_round0)

@@ -31,6 +31,7 @@ from vlasteer.environment import Observation
 from vlasteer.environment import SubtaskOracle
 from vlasteer.environment import VecEnv
 from vlasteer.errors import ConfigError
+from vlasteer.lfp_io import INITIAL_IMAGE
 from vlasteer.lfp_io import PREVIOUS_LINE
 
 
@@ -163,9 +164,10 @@ class LanguagePolicyLike(Protocol):
 class ClosedLoopLFP(_PerSlot):
     """l_t = LFP(o_t; task) at every replan step, batched over the replanning slots.
 
-    The LFP is told the episode's instruction (under its semantic perturbation) as the task, and
+    The LFP is told the episode's instruction (under its semantic perturbation) as the task,
     ``observations["previous_line"]`` holds l_{t-1} ("" at an episode's first step), which only an LFP
-    trained with ``sft.history`` reads.
+    trained with ``sft.history`` reads, and ``observations["initial_agent_image"]`` the episode's first
+    agent view, which only an LFP trained with ``sft.initial_view`` reads.
     Exceptions from the LFP and malformed output are infrastructure faults (``LanguageSourceError``).
     """
 
@@ -177,14 +179,22 @@ class ClosedLoopLFP(_PerSlot):
             )
         self.policy = policy
         self._said: dict[int, str] = {}
+        self._first: dict[int, np.ndarray] = {}
 
     def reset(self, env_id: int, spec: EpisodeSpec, info: EnvInfo) -> None:
         super().reset(env_id, spec, info)
         self._said[env_id] = ""
+        self._first.pop(env_id, None)
 
     def prompts(self, env, env_ids, obs, replan_index) -> list[str]:
         tasks = [self.instruction(i) for i in env_ids]
+        agent = np.asarray(obs["agent_image"]) if "agent_image" in obs else None
+        if agent is not None:  # the first view of each episode is the one its first replan step saw
+            for k, i in enumerate(env_ids):
+                self._first.setdefault(i, agent[k].copy())
         obs = {**obs, PREVIOUS_LINE: np.array([self._said.get(i, "") for i in env_ids], dtype=np.str_)}
+        if agent is not None:
+            obs[INITIAL_IMAGE] = np.stack([self._first[i] for i in env_ids])
         try:
             out = self.policy.generate(obs, tasks)
         except LanguageSourceError:

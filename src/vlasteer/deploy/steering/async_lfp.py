@@ -19,6 +19,7 @@ from vlasteer.environment import EnvInfo
 from vlasteer.environment import EpisodeSpec
 from vlasteer.errors import ConfigError
 from vlasteer.errors import check_name
+from vlasteer.lfp_io import INITIAL_IMAGE
 from vlasteer.lfp_io import PREVIOUS_LINE
 from vlasteer.rollouts.language_sources import LanguagePolicyLike
 from vlasteer.rollouts.language_sources import LanguageSourceError
@@ -61,6 +62,7 @@ class AsyncLFP:
         self._pending: dict[int, _Job] = {}
         self._latest: dict[int, tuple[int, int, str]] = {}  # slot -> (epoch, replan index of its obs, ℓ)
         self._epoch: dict[int, int] = collections.defaultdict(int)
+        self._first: dict[int, tuple[int, np.ndarray]] = {}  # slot -> (epoch, the episode's first agent view)
         self._error: BaseException | None = None
         self._stopping = False
         self._thread: threading.Thread | None = None
@@ -79,6 +81,7 @@ class AsyncLFP:
             self._epoch[env_id] += 1
             self._latest.pop(env_id, None)
             self._pending.pop(env_id, None)
+            self._first.pop(env_id, None)
 
     def prompts(self, env, env_ids, obs, replan_index) -> list[str]:
         env_ids = list(env_ids)
@@ -91,6 +94,13 @@ class AsyncLFP:
                 # l_{t-1} for an LFP trained with sft.history: the slot's latest published line of this episode
                 got = self._latest.get(i)
                 row[PREVIOUS_LINE] = np.array(got[2] if got is not None and got[0] == self._epoch[i] else "")
+                if (
+                    "agent_image" in row
+                ):  # the episode's first agent view, for an LFP trained with sft.initial_view
+                    first = self._first.get(i)
+                    if first is None or first[0] != self._epoch[i]:
+                        first = self._first[i] = (self._epoch[i], row["agent_image"].copy())
+                    row[INITIAL_IMAGE] = first[1]
                 self._pending[i] = _Job(self._epoch[i], int(replan_index[k]), row, self.instruction(i))
             self._ensure_thread()
             self._cond.notify_all()
