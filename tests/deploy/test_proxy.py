@@ -260,9 +260,11 @@ def test_lfp_view_maps_the_openpi_layouts():
     view = lfp_view(droid)
     assert view["wrist_image"].shape == (1, 16, 16, 3)
     assert view["state"].shape == (1, 8)
-    # a client cannot say what the LFP said last: that would move the gate's ψ at o_0
-    view = lfp_view({**droid, "previous_line": np.array("pick up the bowl")})
+    # a client cannot say what the LFP said last, nor which view was the first: either would move the gate's ψ at o_0
+    first = np.ones((16, 16, 3), np.uint8)
+    view = lfp_view({**droid, "previous_line": np.array("pick up the bowl"), "initial_agent_image": first})
     assert "previous_line" not in view
+    assert "initial_agent_image" not in view
 
 
 def test_config_errors_and_factory_loading():

@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from vlasteer.lfp_io import INITIAL_IMAGE
 from vlasteer.lfp_io import PREVIOUS_LINE
 
 # Where each openpi embodiment puts its images and state, mapped to what the LFP reads.
@@ -29,12 +30,13 @@ def lfp_view(request: dict[str, Any]) -> dict[str, np.ndarray]:
     Images arrive as the VLA sees them (openpi clients rotate LIBERO's renders before sending), so the
     LFP looks at the same picture. Known layouts (LIBERO, DROID, tabletop) are mapped to
     ``agent_image``, ``wrist_image`` and ``state``; every other array is also passed under its own name,
-    except ``previous_line``: what the LFP said last is the steering source's to give (``ClosedLoopLFP``), and
-    a client's array under that name would change the gate's ψ at o_0.
+    except ``previous_line`` and ``initial_agent_image``: what the LFP said last and the episode's first view
+    are the steering source's to give (``ClosedLoopLFP``), and a client's array under either name would
+    change the gate's ψ at o_0.
     """
     out: dict[str, np.ndarray] = {}
     for key, value in request.items():
-        if key not in ("prompt", PREVIOUS_LINE) and isinstance(value, np.ndarray):
+        if key not in ("prompt", PREVIOUS_LINE, INITIAL_IMAGE) and isinstance(value, np.ndarray):
             out[str(key)] = value[None]
     for image, wrist, state in _LAYOUTS:
         if image in request and wrist in request:

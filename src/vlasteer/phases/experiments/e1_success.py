@@ -124,6 +124,11 @@ def lfp_notes(sft) -> list[str]:
             "Beyond the paper: the LFP also reads the line it said at the previous replan step (sft.history, "
             f'hidden in {sft.history_dropout:.0%} of training rows); docs/lfp.md, "Proprioception and history".'
         )
+    if sft.initial_view:
+        notes.append(
+            "Beyond the paper: the LFP also reads the agent view of the episode's first replan step (sft.initial_view; "
+            'the paper\'s LFP sees the current images only; docs/lfp.md, "The first view").'
+        )
     if sft.onpolicy_error_repeat > 1:
         notes.append(
             f"Beyond the paper: on-policy rows where the narrator corrected π^SFT appear {sft.onpolicy_error_repeat} "
