@@ -115,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     from vlasteer.envs.tabletop.tasks import TRAIN_TASKS
     from vlasteer.lfp_training import TRAIN_PRESETS
     from vlasteer.lfps.builtin import BuiltinLFP
-    from vlasteer.lfps.builtin import BuiltinLFPConfig
+    from vlasteer.lfps.builtin_config import BuiltinLFPConfig
 
     t0 = time.perf_counter()
     train, _ = collect(TRAIN_TASKS, range(cfg.episodes_per_task), cfg.conditions, cfg.replan_steps)

@@ -8,7 +8,7 @@ import pytest
 from vlasteer.deploy.lfp_process import LFPProcess
 from vlasteer.errors import VlasteerError
 from vlasteer.lfps.builtin import BuiltinLFP
-from vlasteer.lfps.builtin import BuiltinLFPConfig
+from vlasteer.lfps.builtin_config import BuiltinLFPConfig
 from vlasteer.rollouts.language_sources import LanguageSourceError
 
 SMALL = BuiltinLFPConfig(

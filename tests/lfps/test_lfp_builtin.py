@@ -20,7 +20,7 @@ from vlasteer.lfp_io import clean_line
 from vlasteer.lfp_training import TrainConfig
 from vlasteer.lfps import new_policy
 from vlasteer.lfps.builtin import BuiltinLFP
-from vlasteer.lfps.builtin import BuiltinLFPConfig
+from vlasteer.lfps.builtin_config import BuiltinLFPConfig
 
 SMALL = BuiltinLFPConfig(
     d_model=32,

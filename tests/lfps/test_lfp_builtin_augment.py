@@ -20,7 +20,7 @@ from vlasteer.language_policy import load
 from vlasteer.lfp_training import TrainConfig
 from vlasteer.lfps import new_policy
 from vlasteer.lfps.builtin import BuiltinLFP
-from vlasteer.lfps.builtin import BuiltinLFPConfig
+from vlasteer.lfps.builtin_config import BuiltinLFPConfig
 from vlasteer.lfps.builtin_net import ViewEncoder
 from vlasteer.lfps.builtin_net import random_shift
 from vlasteer.phases.experiments.e1_success import lfp_notes

@@ -25,7 +25,7 @@ from vlasteer.lfp_training import TrainConfig
 from vlasteer.lfps import new_policy
 from vlasteer.lfps import train_lfp
 from vlasteer.lfps.builtin import BuiltinLFP
-from vlasteer.lfps.builtin import BuiltinLFPConfig
+from vlasteer.lfps.builtin_config import BuiltinLFPConfig
 
 
 def state_cued(n: int = 16, size: int = 32) -> LanguageDataset:

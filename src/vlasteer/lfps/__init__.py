@@ -57,7 +57,7 @@ def new_policy(
     """
     if backend == "builtin":
         from vlasteer.lfps.builtin import BuiltinLFP
-        from vlasteer.lfps.builtin import BuiltinLFPConfig
+        from vlasteer.lfps.builtin_config import BuiltinLFPConfig
 
         cfg = BuiltinLFPConfig(
             device=device,

@@ -17,7 +17,7 @@ from torch.nn import functional as F
 
 
 class NetShape(Protocol):
-    """The sizes the network is built from (``lfps.builtin.BuiltinLFPConfig`` is one); named here rather
+    """The sizes the network is built from (``lfps.builtin_config.BuiltinLFPConfig`` is one); named here rather
     than imported, so the network module does not depend on the policy module that wraps it."""
 
     d_model: int
