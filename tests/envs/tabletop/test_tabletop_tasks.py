@@ -124,9 +124,9 @@ def test_initial_states_vary_with_the_seed():
 
 def test_distractors_keep_clear_of_fixtures_and_task_objects():
     from vlasteer.envs.tabletop import CONDITIONS
+    from vlasteer.envs.tabletop.layouts import make_layout
     from vlasteer.envs.tabletop.objects import CATEGORY_INDEX
     from vlasteer.envs.tabletop.objects import RADIUS
-    from vlasteer.envs.tabletop.tasks import make_layout
 
     def radius(slot) -> float:
         return RADIUS[CATEGORY_INDEX[slot.category]]

@@ -17,11 +17,11 @@ from vlasteer.envs.tabletop.env import InvalidActionError
 from vlasteer.envs.tabletop.env import TabletopConfig
 from vlasteer.envs.tabletop.env import TabletopEnv
 from vlasteer.envs.tabletop.expert import ScriptedExpert
+from vlasteer.envs.tabletop.task_types import Task
 from vlasteer.envs.tabletop.tasks import COMPOSE_TASKS
 from vlasteer.envs.tabletop.tasks import PERTURBATIONS
 from vlasteer.envs.tabletop.tasks import TASKS
 from vlasteer.envs.tabletop.tasks import TRAIN_TASKS
-from vlasteer.envs.tabletop.tasks import Task
 from vlasteer.envs.tabletop.tasks import get_task
 
 __all__ = [

@@ -28,11 +28,11 @@ from vlasteer.envs.tabletop import render
 from vlasteer.envs.tabletop import world as w
 from vlasteer.envs.tabletop.conditions import TEXTURES
 from vlasteer.envs.tabletop.conditions import get_condition
+from vlasteer.envs.tabletop.layouts import Layout
+from vlasteer.envs.tabletop.layouts import make_layout
+from vlasteer.envs.tabletop.task_types import Task
 from vlasteer.envs.tabletop.tasks import PERTURBATIONS
-from vlasteer.envs.tabletop.tasks import Layout
-from vlasteer.envs.tabletop.tasks import Task
 from vlasteer.envs.tabletop.tasks import get_task
-from vlasteer.envs.tabletop.tasks import make_layout
 from vlasteer.errors import ConfigError
 from vlasteer.errors import VlasteerError
 from vlasteer.errors import check_name

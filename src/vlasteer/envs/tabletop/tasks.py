@@ -1,122 +1,28 @@
-"""Scenes and tasks of the tabletop benchmark.
-
-A *scene* is a set of named objects with nominal positions, per-seed jitter and left/right swaps (so
-a policy has to look at the image to know where things are). A *task* is a scene plus an ordered
-list of goals; its success predicate is "every goal holds", its subtasks are the pick and place
-steps the goals decompose into, and its instructions are generated from the same goals, so the
-task, the oracle and the scripted expert can never disagree.
+"""The tasks of the tabletop benchmark: its scenes, its training and compose tasks, the registry.
 
 Training tasks are modelled on the paper's hardware tasks (CubeSort, CubeMug, MarkerBlock,
 Microwave) and LIBERO-10 (two objects into a basket, a mug on a plate with chips beside it, a bowl
 into a drawer that is then closed). Compose tasks reuse training scenes with new object-container
 pairings or an unseen order of known subtasks. Each scene holds more objects than its training
 task uses, so one scene supports several instructions that need different behaviour.
+
+Siblings: ``task_types.py`` defines scenes, goals and tasks (and words goals as instructions),
+``layouts.py`` samples an episode's initial state from a task.
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
-from dataclasses import field
 from importlib import resources
 
-import numpy as np
-
-from vlasteer.envs.tabletop import objects as cat
 from vlasteer.envs.tabletop import world as w
-from vlasteer.envs.tabletop.conditions import Condition
+from vlasteer.envs.tabletop.task_types import Goal
+from vlasteer.envs.tabletop.task_types import Scene
+from vlasteer.envs.tabletop.task_types import SceneObject
+from vlasteer.envs.tabletop.task_types import Task
 from vlasteer.errors import check_name
 
 PERTURBATIONS = ("nominal", "sood1", "sood2", "sood3", "sood4")
-
-
-@dataclass(frozen=True)
-class SceneObject:
-    name: str
-    """How instructions refer to it, e.g. "green cube" (unique within the scene)."""
-    category: str
-    colour: str
-    x: float
-    y: float
-    jitter: float = 0.06
-    """Uniform per-seed jitter of x and y, world units."""
-    openness: float = 0.0
-    """Fixtures: initial openness."""
-
-
-@dataclass(frozen=True)
-class Scene:
-    name: str
-    objects: tuple[SceneObject, ...]
-    swaps: tuple[tuple[str, str], ...] = ()
-    """Pairs of objects whose positions swap with probability 1/2 per seed."""
-
-    def index(self, name: str) -> int:
-        names = [o.name for o in self.objects]
-        return names.index(check_name(f"object in scene {self.name!r}", name, names))
-
-
-@dataclass(frozen=True)
-class Goal:
-    kind: int
-    """world.GOAL_PLACE, GOAL_RIGHT_OF, GOAL_CLOSE, ..."""
-    obj: str
-    ref: str = ""
-
-
-def _prep(container_category: str) -> str:
-    return {"plate": "on", "microwave": "on top of"}.get(container_category, "in")
-
-
-def goal_instruction(scene: Scene, goal: Goal) -> str:
-    """The canonical instruction for achieving one goal (the last subtask of that goal)."""
-    if goal.kind == w.GOAL_PICK:
-        return f"pick up the {goal.obj}"
-    if goal.kind == w.GOAL_PLACE:
-        ref = scene.objects[scene.index(goal.ref)]
-        return f"put the {goal.obj} {_prep(ref.category)} the {goal.ref}"
-    if goal.kind == w.GOAL_RIGHT_OF:
-        return f"put the {goal.obj} to the right of the {goal.ref}"
-    fixture = scene.objects[scene.index(goal.obj)]
-    verb = "close" if goal.kind == w.GOAL_CLOSE else "open"
-    return f"{verb} the microwave door" if fixture.category == "microwave" else f"{verb} the {goal.obj}"
-
-
-def goal_subtasks(scene: Scene, goal: Goal) -> tuple[str, ...]:
-    """Subtask instructions for one goal: pick then place for moves, one step for a fixture."""
-    if goal.kind in (w.GOAL_PLACE, w.GOAL_RIGHT_OF):
-        return (f"pick up the {goal.obj}", goal_instruction(scene, goal))
-    return (goal_instruction(scene, goal),)
-
-
-@dataclass(frozen=True)
-class Task:
-    name: str
-    scene: Scene
-    instruction: str
-    """The nominal instruction (what the VLA is trained on)."""
-    goals: tuple[Goal, ...]
-    max_steps: int
-    split: str
-    """"train" (the VLA and LFP are trained on it) or "compose" (unseen recombination)."""
-    vla_subtask_data: bool = True
-    """False: the VLA never sees this task's subtask instructions (the paper's Microwave)."""
-    paraphrases: dict[str, str] = field(default_factory=dict)
-    """sood1..sood4 -> paraphrased instruction."""
-    description: str = ""
-
-    @property
-    def subtasks(self) -> tuple[str, ...]:
-        return tuple(s for g in self.goals for s in goal_subtasks(self.scene, g))
-
-    def instruction_for(self, perturbation: str) -> str:
-        if perturbation == "nominal":
-            return self.instruction
-        return self.paraphrases[check_name("perturbation", perturbation, ("nominal", *self.paraphrases))]
-
-    def success(self, world: w.World) -> np.ndarray:
-        """(B,) bool success predicate, for tables loaded with this task's goals."""
-        return world.success()
 
 
 # ---------------------------------------------------------------------------------------- scenes
@@ -369,102 +275,3 @@ COMPOSE_TASKS = tuple(n for n, t in TASKS.items() if t.split == "compose")
 
 def get_task(name: str) -> Task:
     return TASKS[check_name("task", name, TASKS)]
-
-
-# ---------------------------------------------------------------------------------------- layouts
-# Novel distractors: (category, colour) pairs that appear in no scene.
-DISTRACTORS: tuple[tuple[str, str], ...] = (
-    ("cube", "purple"),
-    ("can", "pink"),
-    ("chips", "cyan"),
-    ("block", "yellow"),
-    ("mug", "grey"),
-    ("bowl", "purple"),
-    ("marker", "pink"),
-)
-
-
-@dataclass(frozen=True)
-class Layout:
-    """One episode's initial state, ready for ``World.load``, plus the names of its slots."""
-
-    slots: list[w.SlotLayout]
-    names: list[str]
-    gripper: tuple[float, float]
-    goals: list[tuple[int, int, int]]
-    camera_rotation: float
-    """Radians."""
-    camera_zoom: float
-    camera_center: tuple[float, float]
-
-
-def _keep_clear(slot: w.SlotLayout) -> list[tuple[np.ndarray, float]]:
-    """Discs (centre, radius) a distractor must not overlap: the object, and a fixture's moving parts."""
-    c = cat.CATEGORIES[cat.CATEGORY_INDEX[slot.category]]
-    base = np.array([slot.x, slot.y])
-    if c.fixture == cat.FIXTURE_DRAWER:  # the cabinet, and the drawer pulled fully out
-        return [(base, 0.28), (base - np.array([0.0, cat.DRAWER_TRAVEL + 0.05]), 0.28)]
-    if c.fixture == cat.FIXTURE_MICROWAVE:  # the body, and the quarter circle the door sweeps
-        hinge = base + np.array(cat.MICROWAVE_HINGE)
-        return [(base, 0.3), (hinge + np.array([0.17, -0.17]), 0.32)]
-    return [(base, c.radius)]
-
-
-def episode_rng(task: str, condition: str, seed: int) -> np.random.Generator:
-    """The per-episode generator: a function of the spec only, never of batching."""
-    key = [int(b) for b in f"{task}|{condition}".encode()]
-    return np.random.default_rng([seed & 0xFFFFFFFF, seed >> 32 & 0xFFFFFFFF, *key])
-
-
-def make_layout(task: Task, condition: Condition, seed: int) -> Layout:
-    """Sample the initial state of one episode (deterministic in task, condition and seed)."""
-    rng = episode_rng(task.name, condition.name, seed)
-    scene = task.scene
-    xy = {o.name: np.array([o.x, o.y]) for o in scene.objects}
-    for a, b in scene.swaps:
-        if rng.random() < 0.5:
-            xy[a], xy[b] = xy[b].copy(), xy[a].copy()
-    slots, names = [], []
-    for o in scene.objects:
-        p = xy[o.name] + rng.uniform(-o.jitter, o.jitter, size=2)
-        slots.append(w.SlotLayout(o.category, o.colour, float(p[0]), float(p[1]), openness=o.openness))
-        names.append(o.name)
-    placed = [disc for s in slots for disc in _keep_clear(s)]
-    placed.append((np.array([0.0, -0.72]), 0.12))  # where the gripper starts
-    for g in task.goals:
-        if g.kind == w.GOAL_RIGHT_OF:  # where the object must be put down
-            ref = slots[scene.index(g.ref)]
-            gap = cat.RADIUS[cat.CATEGORY_INDEX[ref.category]] + 0.25
-            placed.append((np.array([ref.x + gap, ref.y]), 0.15))
-    if condition.num_distractors:
-        order = rng.permutation(len(DISTRACTORS))[: condition.num_distractors]
-        for i in order:
-            category, colour = DISTRACTORS[i]
-            r = cat.RADIUS[cat.CATEGORY_INDEX[category]]
-            for _ in range(200):
-                p = rng.uniform(-0.85, 0.85, size=2)
-                if all(np.linalg.norm(p - q) > r + rq + 0.04 for q, rq in placed):
-                    break
-            else:  # crowded: leave it out rather than overlap a task object
-                continue
-            placed.append((p, r))
-            slots.append(w.SlotLayout(category, colour, float(p[0]), float(p[1])))
-            names.append(f"{colour} {category}")
-    gripper = (float(rng.uniform(-0.15, 0.15)), float(rng.uniform(-0.8, -0.65)))
-    goals = []
-    for g in task.goals:
-        obj = scene.index(g.obj)
-        ref = scene.index(g.ref) if g.ref else 0
-        goals.append((g.kind, obj, ref))
-    j = condition.camera_jitter
-    rot = np.deg2rad(condition.camera_rotation_deg + rng.uniform(-j, j))
-    off = np.array(condition.camera_offset) + rng.uniform(-j, j, size=2) / 100.0
-    return Layout(
-        slots=slots,
-        names=names,
-        gripper=gripper,
-        goals=goals,
-        camera_rotation=float(rot),
-        camera_zoom=float(condition.camera_zoom),
-        camera_center=(float(off[0]), float(off[1])),
-    )
