@@ -113,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(cfg.threads)
     from vlasteer.envs.tabletop.tasks import TRAIN_TASKS
-    from vlasteer.lfp_training import TRAIN_PRESETS
+    from vlasteer.lfp_train_config import TRAIN_PRESETS
     from vlasteer.lfps.builtin import BuiltinLFP
     from vlasteer.lfps.builtin import BuiltinLFPConfig
 

@@ -94,7 +94,7 @@ def observations(cfg: BenchConfig):
 
 def builtin_lfps(cfg: BenchConfig, rows) -> dict[str, Any]:
     from vlasteer.language_policy import load
-    from vlasteer.lfp_training import TRAIN_PRESETS
+    from vlasteer.lfp_train_config import TRAIN_PRESETS
     from vlasteer.lfps.builtin import BuiltinLFP
 
     if cfg.run is not None:

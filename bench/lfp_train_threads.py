@@ -20,7 +20,7 @@ from pathlib import Path
 
 from vlasteer.config import write_json
 from vlasteer.language_dataset import load_run_dataset
-from vlasteer.lfp_training import train_preset
+from vlasteer.lfp_train_config import train_preset
 from vlasteer.lfps import train_lfp
 
 

@@ -24,12 +24,12 @@ from vlasteer.language_policy import load
 from vlasteer.lfp_io import MAX_LINE_CHARS
 from vlasteer.lfp_io import check_inputs
 from vlasteer.lfp_io import clean_line
-from vlasteer.lfp_training import TRAIN_PRESETS
-from vlasteer.lfp_training import TrainConfig
+from vlasteer.lfp_train_config import TRAIN_PRESETS
+from vlasteer.lfp_train_config import TrainConfig
+from vlasteer.lfp_train_config import train_preset
 from vlasteer.lfp_training import _resume_key
 from vlasteer.lfp_training import fit
 from vlasteer.lfp_training import learning_rate
-from vlasteer.lfp_training import train_preset
 
 
 def make_dataset(n: int = 12, size: int = 16, seed: int = 0) -> LanguageDataset:

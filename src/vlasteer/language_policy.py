@@ -31,8 +31,8 @@ from vlasteer.environment import Observation
 from vlasteer.errors import VlasteerError
 from vlasteer.errors import check_name
 from vlasteer.language_dataset import LanguageDataset
-from vlasteer.lfp_training import TrainConfig
-from vlasteer.lfp_training import TrainSummary
+from vlasteer.lfp_train_config import TrainConfig
+from vlasteer.lfp_train_config import TrainSummary
 
 MANIFEST = "lfp.json"
 """Every saved LFP directory holds this file: ``{"backend": NAME, ...}``; ``load`` dispatches on it."""

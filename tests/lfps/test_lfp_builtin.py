@@ -17,7 +17,7 @@ from vlasteer.language_dataset import LanguageDataset
 from vlasteer.language_policy import LanguagePolicy
 from vlasteer.language_policy import load
 from vlasteer.lfp_io import clean_line
-from vlasteer.lfp_training import TrainConfig
+from vlasteer.lfp_train_config import TrainConfig
 from vlasteer.lfps import new_policy
 from vlasteer.lfps.builtin import BuiltinLFP
 from vlasteer.lfps.builtin import BuiltinLFPConfig

@@ -17,7 +17,7 @@ from test_lfp_builtin import cue_dataset
 
 from vlasteer.errors import ConfigError
 from vlasteer.language_policy import load
-from vlasteer.lfp_training import TrainConfig
+from vlasteer.lfp_train_config import TrainConfig
 from vlasteer.lfps import new_policy
 from vlasteer.lfps.builtin import BuiltinLFP
 from vlasteer.lfps.builtin import BuiltinLFPConfig

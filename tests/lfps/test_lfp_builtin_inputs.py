@@ -21,7 +21,7 @@ from vlasteer.errors import VlasteerError
 from vlasteer.language_dataset import LanguageDataset
 from vlasteer.language_policy import load
 from vlasteer.lfp_io import PREVIOUS_LINE
-from vlasteer.lfp_training import TrainConfig
+from vlasteer.lfp_train_config import TrainConfig
 from vlasteer.lfps import new_policy
 from vlasteer.lfps import train_lfp
 from vlasteer.lfps.builtin import BuiltinLFP

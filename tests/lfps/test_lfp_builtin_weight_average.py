@@ -13,7 +13,7 @@ from test_lfp_builtin import cue_dataset
 
 from vlasteer.config import parse
 from vlasteer.language_policy import load
-from vlasteer.lfp_training import TrainConfig
+from vlasteer.lfp_train_config import TrainConfig
 from vlasteer.lfps.builtin import BuiltinLFP
 from vlasteer.phases.experiments.e1_success import lfp_notes
 from vlasteer.phases.schema import PipelineConfig

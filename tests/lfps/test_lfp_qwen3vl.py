@@ -18,7 +18,7 @@ from vlasteer.errors import VlasteerError
 from vlasteer.language_dataset import LanguageDataset
 from vlasteer.language_policy import LanguagePolicy
 from vlasteer.language_policy import load
-from vlasteer.lfp_training import TrainConfig
+from vlasteer.lfp_train_config import TrainConfig
 
 pytest.importorskip("peft")
 pytest.importorskip("transformers")

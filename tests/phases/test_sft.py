@@ -14,7 +14,7 @@ import pytest
 from vlasteer import cli
 from vlasteer.language_dataset import LanguageDataset
 from vlasteer.language_policy import load
-from vlasteer.lfp_training import TrainConfig
+from vlasteer.lfp_train_config import TrainConfig
 from vlasteer.lfps import TRAIN_STATE
 from vlasteer.lfps import train_lfp
 from vlasteer.lfps.builtin import BuiltinLFP

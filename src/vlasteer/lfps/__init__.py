@@ -21,8 +21,8 @@ from vlasteer.language_dataset import LanguageDataset
 from vlasteer.language_policy import MANIFEST
 from vlasteer.language_policy import LanguagePolicy
 from vlasteer.language_policy import load
-from vlasteer.lfp_training import TrainConfig
-from vlasteer.lfp_training import TrainSummary
+from vlasteer.lfp_train_config import TrainConfig
+from vlasteer.lfp_train_config import TrainSummary
 
 TRAIN_STATE = "train_state"
 """``OUT/train_state``: the step checkpoints a cut-short training resumes from."""

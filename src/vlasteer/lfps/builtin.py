@@ -64,8 +64,8 @@ from vlasteer.language_policy import read_manifest
 from vlasteer.language_policy import write_manifest
 from vlasteer.lfp_io import check_inputs
 from vlasteer.lfp_io import clean_line
-from vlasteer.lfp_training import TrainConfig
-from vlasteer.lfp_training import TrainSummary
+from vlasteer.lfp_train_config import TrainConfig
+from vlasteer.lfp_train_config import TrainSummary
 from vlasteer.lfp_training import TrainsWithFit
 from vlasteer.lfps.builtin_decoder import Decoded
 from vlasteer.lfps.builtin_decoder import greedy

@@ -21,7 +21,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from vlasteer.improvement_head import ImprovementHeadConfig
-from vlasteer.lfp_training import train_preset
+from vlasteer.lfp_train_config import train_preset
 from vlasteer.phases.best_arm_config import BestArmConfig
 from vlasteer.phases.schema import CalibrateConfig
 from vlasteer.phases.schema import ExpConfig

@@ -33,8 +33,8 @@ from vlasteer.envs.registry import get_benchmark
 from vlasteer.errors import ConfigError
 from vlasteer.errors import check_name
 from vlasteer.improvement_head import ImprovementHeadConfig
-from vlasteer.lfp_training import TrainConfig
-from vlasteer.lfp_training import train_preset
+from vlasteer.lfp_train_config import TrainConfig
+from vlasteer.lfp_train_config import train_preset
 from vlasteer.phases.schema_checks import check_names as _check_names
 from vlasteer.phases.schema_checks import parse_context
 from vlasteer.phases.schema_checks import positive as _positive

@@ -13,8 +13,8 @@ from typing import Literal
 from vlasteer.chat.chat_config import ChatEndpointConfig
 from vlasteer.errors import ConfigError
 from vlasteer.errors import check_name
-from vlasteer.lfp_training import TrainConfig
-from vlasteer.lfp_training import train_preset
+from vlasteer.lfp_train_config import TrainConfig
+from vlasteer.lfp_train_config import train_preset
 from vlasteer.phases.best_arm_config import BestArmConfig
 from vlasteer.phases.schema_checks import parse_context
 from vlasteer.phases.schema_checks import positive as _positive
