@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import sys
 from pathlib import Path
 from types import ModuleType
 
@@ -34,6 +35,8 @@ def load_bench():
     def load(name: str) -> ModuleType:
         spec = importlib.util.spec_from_file_location(name, BENCH_DIR / f"{name}.py")
         module = importlib.util.module_from_spec(spec)
+        # registered before it runs, as an import would: a dataclass in the script looks its module up there
+        sys.modules[name] = module
         spec.loader.exec_module(module)
         return module
 
