@@ -191,7 +191,8 @@ class ClosedLoopLFP(_PerSlot):
         agent = np.asarray(obs["agent_image"]) if "agent_image" in obs else None
         if agent is not None:  # the first view of each episode is the one its first replan step saw
             for k, i in enumerate(env_ids):
-                self._first.setdefault(i, agent[k].copy())
+                if i not in self._first:  # copied once per episode, not at every replan step
+                    self._first[i] = agent[k].copy()
         obs = {**obs, PREVIOUS_LINE: np.array([self._said.get(i, "") for i in env_ids], dtype=np.str_)}
         if agent is not None:
             obs[INITIAL_IMAGE] = np.stack([self._first[i] for i in env_ids])
