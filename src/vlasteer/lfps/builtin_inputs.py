@@ -1,6 +1,7 @@
 """What the built-in LFP reads besides its two images and the task, validated: the robot's state
 (``BuiltinLFPConfig.state_dim``), the previous replan step's line (``BuiltinLFPConfig.history``) and the
-episode's first agent view (``BuiltinLFPConfig.initial_view``); and the digest of a row's inputs that lets ``generate`` reuse the gate's encoding of the same rows."""
+episode's first agent view (``BuiltinLFPConfig.initial_view``); and the digest of a row's inputs that
+lets ``generate`` reuse the gate's encoding of the same rows."""
 
 from __future__ import annotations
 

@@ -94,9 +94,8 @@ class AsyncLFP:
                 # l_{t-1} for an LFP trained with sft.history: the slot's latest published line of this episode
                 got = self._latest.get(i)
                 row[PREVIOUS_LINE] = np.array(got[2] if got is not None and got[0] == self._epoch[i] else "")
-                if (
-                    "agent_image" in row
-                ):  # the episode's first agent view, for an LFP trained with sft.initial_view
+                # the episode's first agent view, for an LFP trained with sft.initial_view
+                if "agent_image" in row:
                     first = self._first.get(i)
                     if first is None or first[0] != self._epoch[i]:
                         first = self._first[i] = (self._epoch[i], row["agent_image"].copy())
