@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import contextlib
 import http
-import inspect
 import itertools
 import logging
 import os
@@ -60,20 +59,10 @@ from vlasteer.deploy.steering import Steerer
 from vlasteer.errors import VlasteerError
 from vlasteer.rollouts.language_sources import Gate
 from vlasteer.vlas.openpi import protocol
+from vlasteer.vlas.openpi.connection import connect_options
 from vlasteer.vlas.openpi.ws_server import WebsocketServer
 
 logger = logging.getLogger(__name__)
-
-
-def _connect_options() -> dict[str, Any]:
-    # Keyword arguments that only some websockets versions know (as in vlas/openpi/connection.py).
-    params = inspect.signature(websockets.sync.client.connect).parameters
-    options: dict[str, Any] = {}
-    if "proxy" in params:  # a loopback or LAN policy server must not go through HTTP_PROXY
-        options["proxy"] = None
-    if "legacy" in params:
-        options["legacy"] = True
-    return options
 
 
 class UpstreamError(VlasteerError):
@@ -109,7 +98,7 @@ class SteeringProxy(WebsocketServer):
         self._opened: dict[Any, tuple[Any, bytes, float]] = {}
         self._opened_lock = threading.Lock()
         self._ids = itertools.count(1)
-        self._options = _connect_options()
+        self._options = connect_options()
 
     @property
     def pending_upstreams(self) -> int:

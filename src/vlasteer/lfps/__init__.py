@@ -42,6 +42,7 @@ def new_policy(
     history_dropout: float = 0.0,
     augment_shift: int = 0,
     initial_view: bool = False,
+    initial_fusion: str = "tokens",
 ) -> LanguagePolicy:
     """A freshly initialised LFP of ``backend``.
 
@@ -49,7 +50,8 @@ def new_policy(
     (``BuiltinLFPConfig.state_dim``); ``history``: it also reads the previous replan step's line
     (``BuiltinLFPConfig.history``); ``augment_shift``: it trains on randomly shifted views
     (``BuiltinLFPConfig.augment_shift``); ``initial_view``: it also reads the episode's first agent view
-    (``BuiltinLFPConfig.initial_view``). Qwen3-VL reads images and the task only and refuses all four.
+    (``BuiltinLFPConfig.initial_view``), fused as ``initial_fusion`` says. Qwen3-VL reads images and the task
+    only and refuses all four.
 
     ``vocabulary``: texts whose words the untrained policy can say. The built-in LFP's output layer
     scores only tokens it was trained on or given here (``lfps/builtin.py``); Qwen3-VL's is its
@@ -67,6 +69,7 @@ def new_policy(
             history_dropout=history_dropout,
             augment_shift=augment_shift,
             initial_view=initial_view,
+            initial_fusion=initial_fusion,
         )
         lfp = BuiltinLFP(cfg)
         if vocabulary:
@@ -106,6 +109,7 @@ def train_lfp(
     history_dropout: float = 0.0,
     augment_shift: int = 0,
     initial_view: bool = False,
+    initial_fusion: str = "tokens",
 ) -> TrainSummary:
     """Train an LFP on ``dataset`` into ``out``, resuming from ``out/train_state`` when a run was cut short.
 
@@ -137,6 +141,7 @@ def train_lfp(
             history_dropout=history_dropout,
             augment_shift=augment_shift,
             initial_view=initial_view,
+            initial_fusion=initial_fusion,
         )
     )
     summary = policy.train(dataset, train, checkpoint_dir=out / TRAIN_STATE, progress=progress)

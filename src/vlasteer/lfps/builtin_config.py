@@ -61,6 +61,11 @@ class BuiltinLFPConfig:
     the current view where absent), through the agent encoder, as 16 more prompt tokens; off (the default, as
     in the paper) it reads the current observation only. ``sft.initial_view`` sets it (docs/lfp.md, "The first
     view")."""
+    initial_fusion: Literal["tokens", "channels"] = "tokens"
+    """With ``initial_view``, how the first view enters: ``tokens`` (the default) as 16 more prompt tokens;
+    ``channels`` as three more input channels of the agent encoder's first convolution, whose weights for
+    them start at zero, so an untrained network computes exactly what it would without the first view and
+    the prompt has no more tokens (docs/lfp.md, "The first view")."""
     augment_shift: int = 0
     """In training, each view is shifted by up to this many pixels in x and y (edge pixels repeated), a
     random shift per row (DrQ's augmentation); 0 (the default, as in the paper) trains on the frames as
@@ -95,6 +100,13 @@ class BuiltinLFPConfig:
         if not 0 <= self.augment_shift <= self.image_size // 4:
             raise ConfigError(
                 f"augment_shift must be in [0, image_size / 4 = {self.image_size // 4}] pixels, got {self.augment_shift}"
+            )
+        if self.initial_fusion not in ("tokens", "channels"):
+            raise ConfigError(f"initial_fusion must be 'tokens' or 'channels', got {self.initial_fusion!r}")
+        if self.initial_fusion != "tokens" and not self.initial_view:
+            raise ConfigError(
+                f"initial_fusion {self.initial_fusion!r} says how the first view is read, but initial_view is off; "
+                "set initial_view too, or leave initial_fusion at 'tokens'"
             )
         if not 0 <= self.dropout < 1:
             raise ConfigError(f"dropout must be in [0, 1), got {self.dropout}")

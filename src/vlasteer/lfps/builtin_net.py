@@ -34,10 +34,17 @@ class NetShape(Protocol):
     history: bool
     augment_shift: int
     initial_view: bool
+    initial_fusion: str
 
 
 class ViewEncoder(nn.Module):
-    """(B, S, S, 3) uint8 -> (B, 16, d): a strided CNN pooled to a 4 x 4 grid of tokens."""
+    """(B, S, S, 3) uint8 -> (B, 16, d): a strided CNN pooled to a 4 x 4 grid of tokens.
+
+    With ``fuse`` (a convolution like ``net[0]`` without bias, set by ``BuiltinNet`` for
+    ``initial_fusion="channels"``), a second view of the same rows enters the first convolution too:
+    ``net[0](view) + fuse(second)``, one convolution over both views' six channels."""
+
+    fuse: nn.Conv2d
 
     def __init__(self, d: int, image_size: int, augment_shift: int = 0) -> None:
         super().__init__()
@@ -56,16 +63,27 @@ class ViewEncoder(nn.Module):
         self.pos = nn.Parameter(torch.randn(16, d) * 0.02)
         self.norm = nn.LayerNorm(d)
 
-    def forward(self, images: torch.Tensor) -> torch.Tensor:
+    def forward(self, images: torch.Tensor, second: torch.Tensor | None = None) -> torch.Tensor:
+        if (second is None) != (not hasattr(self, "fuse")):
+            raise ValueError(
+                "a second view is given to an encoder without fused channels, or missing for one"
+            )
+        x = self._pixels(images)
+        if second is not None:
+            x = torch.cat([x, self._pixels(second)], 1)
+        if self.training and self.augment_shift:
+            x = random_shift(x, self.augment_shift)  # both views by the same offset
+        h = self.net(x) if second is None else self.net[1:](self.net[0](x[:, :3]) + self.fuse(x[:, 3:]))
+        tokens = h.flatten(2).transpose(1, 2)  # (B, 16, d)
+        return self.norm(tokens + self.pos)
+
+    def _pixels(self, images: torch.Tensor) -> torch.Tensor:
         x = images.permute(0, 3, 1, 2).float().div(255.0).sub(0.5).div(0.25)
         if x.shape[-2:] != (self.image_size, self.image_size):
             x = F.interpolate(
                 x, size=(self.image_size,) * 2, mode="bilinear", antialias=True, align_corners=False
             )
-        if self.training and self.augment_shift:
-            x = random_shift(x, self.augment_shift)
-        tokens = self.net(x).flatten(2).transpose(1, 2)  # (B, 16, d)
-        return self.norm(tokens + self.pos)
+        return x
 
 
 def random_shift(x: torch.Tensor, pad: int) -> torch.Tensor:
@@ -119,7 +137,16 @@ class BuiltinNet(nn.Module):
             self.copy_query = nn.Linear(d, d)
             self.copy_key = nn.Linear(d, d)
             self.copy_gate = nn.Linear(2 * d, 1)
-        if cfg.initial_view:
+        if cfg.initial_view and cfg.initial_fusion == "channels":
+            # the episode's first agent view as three more input channels of the agent encoder's first
+            # convolution (``BuiltinLFPConfig.initial_fusion``), zero at the start: made last and zeroed,
+            # so the network starts as without it
+            first = self.agent.net[0]
+            self.agent.fuse = nn.Conv2d(
+                3, first.out_channels, first.kernel_size, first.stride, first.padding, bias=False
+            )
+            nn.init.zeros_(self.agent.fuse.weight)
+        elif cfg.initial_view:
             # the episode's first agent view, through the agent encoder, as 16 more prompt tokens
             # (``BuiltinLFPConfig.initial_view``); made last, so the other weights start as without it
             self.initial_segment = nn.Parameter(torch.randn(d) * 0.02)
@@ -135,7 +162,7 @@ class BuiltinNet(nn.Module):
         initial: torch.Tensor | None = None,
     ) -> Prompt:
         """The prompt [agent tokens; wrist tokens; (first-view tokens;) (state token;) (previous-line tokens;)
-        task tokens].
+        task tokens]; with the first view fused into the agent encoder, no first-view tokens.
 
         ``state`` (B, state_dim) float32, ``history`` (ids (B, Lh), padding (B, Lh)) and ``initial`` (B, S, S, 3)
         uint8 are required when the network was built with them and refused otherwise."""
@@ -147,15 +174,16 @@ class BuiltinNet(nn.Module):
             raise ValueError(
                 "a previous line is given to a network without history tokens, or missing for one"
             )
-        if (initial is None) != (not hasattr(self, "initial_segment")):
+        fused = hasattr(self.agent, "fuse")
+        if (initial is None) != (not (fused or hasattr(self, "initial_segment"))):
             raise ValueError(
-                "a first view is given to a network without first-view tokens, or missing for one with them"
+                "a first view is given to a network that does not read one, or missing for one that does"
             )
-        a = self.agent(agent) + self.segment.weight[0]
+        a = self.agent(agent, initial if fused else None) + self.segment.weight[0]
         w = self.wrist(wrist) + self.segment.weight[1]
         t = self.embed(task_ids) + self.task_pos[: task_ids.shape[1]] + self.segment.weight[2]
         views = [a, w]
-        if initial is not None:
+        if initial is not None and not fused:
             views.append(self.agent(initial) + self.initial_segment)
         if state is not None:
             views.append((self.state(state) + self.state_segment)[:, None])

@@ -129,6 +129,9 @@ class SFTConfig:
     """builtin only: the LFP also reads the agent view at the episode's first replan step, as 16 more prompt
     tokens, so whether an object has left its start spot is a comparison of two views. Beyond the paper
     (docs/lfp.md, "The first view")."""
+    initial_fusion: Literal["tokens", "channels"] = "tokens"
+    """With ``initial_view``: ``tokens``, 16 more prompt tokens; ``channels``, three more input channels of the
+    agent encoder's first convolution, zero at the start (``BuiltinLFPConfig.initial_fusion``)."""
     fit_target: float = 0.0
     """After the last round: while some task's open-loop fit on that round's training rows (greedy line ==
     label) is below this, fine-tune again with ``onpolicy_train`` (``phases/row_fit.py``). 0: off. Beyond
@@ -147,6 +150,11 @@ class SFTConfig:
                 raise ConfigError(
                     f"sft.{name} is for the builtin LFP; the qwen3vl LFP reads images and the task only"
                 )
+        check_name("sft.initial_fusion", self.initial_fusion, ("tokens", "channels"))
+        if self.initial_fusion != "tokens" and not self.initial_view:
+            raise ConfigError(
+                f"sft.initial_fusion {self.initial_fusion} says how the first view is read; set sft.initial_view too"
+            )
         if self.onpolicy_rounds < 0:
             raise ConfigError(f"sft.onpolicy_rounds must be >= 0, got {self.onpolicy_rounds}")
         _positive(self, "onpolicy_rollouts")

@@ -56,6 +56,7 @@ def ensure_base(run: RunDir) -> Path:
             history_dropout=c.sft.history_dropout,
             augment_shift=c.sft.augment_shift,
             initial_view=reads_initial_view(run, nar),
+            initial_fusion=c.sft.initial_fusion,
         ).save(base)
     return base
 
@@ -130,6 +131,7 @@ def run_sft(run: RunDir) -> dict:
             history_dropout=c.sft.history_dropout,
             augment_shift=c.sft.augment_shift,
             initial_view=reads_initial_view(run, dataset),
+            initial_fusion=c.sft.initial_fusion,
         )
 
     history = run_rounds(run, load_run_dataset(run.root, "nar"), train_round0=train_round0)

@@ -126,7 +126,8 @@ def lfp_notes(sft) -> list[str]:
         )
     if sft.initial_view:
         notes.append(
-            "Beyond the paper: the LFP also reads the agent view of the episode's first replan step (sft.initial_view; "
+            "Beyond the paper: the LFP also reads the agent view of the episode's first replan step (sft.initial_view, "
+            f"as {'more prompt tokens' if sft.initial_fusion == 'tokens' else 'more input channels of the agent encoder'}; "
             'the paper\'s LFP sees the current images only; docs/lfp.md, "The first view").'
         )
     if sft.onpolicy_error_repeat > 1:

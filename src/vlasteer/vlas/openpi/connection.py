@@ -28,8 +28,9 @@ from vlasteer.vlas.openpi.client_config import OpenPIClientConfig
 logger = logging.getLogger("vlasteer.vlas.openpi.client")
 
 
-def _connect_options() -> dict[str, Any]:
-    # Keyword arguments that only some websockets versions (>= 13 supported) know.
+def connect_options() -> dict[str, Any]:
+    """Keyword arguments for ``websockets.sync.client.connect`` that only some websockets versions (>= 13
+    supported) know; the steering proxy's upstream connection uses them too."""
     params = inspect.signature(websockets.sync.client.connect).parameters
     options: dict[str, Any] = {}
     if "proxy" in params:  # 15+: a loopback or LAN policy server must not go through HTTP_PROXY
@@ -39,7 +40,7 @@ def _connect_options() -> dict[str, Any]:
     return options
 
 
-_CONNECT_OPTIONS = _connect_options()
+_CONNECT_OPTIONS = connect_options()
 
 
 class _Client(Protocol):
