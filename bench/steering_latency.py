@@ -61,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     from vlasteer.rollouts.language_sources import TaskInstruction
     from vlasteer.rollouts.rollout import run_episodes
     from vlasteer.vlas.builtin.policy import load_builtin_vla
-    from vlasteer.vlas.builtin.train import TRAIN_SEED_SPACE
+    from vlasteer.vlas.builtin.train_config import TRAIN_SEED_SPACE
 
     vla = load_builtin_vla()
 

@@ -10,8 +10,8 @@ from vlasteer.errors import VlasteerError
 from vlasteer.improvement_ensemble import EnsembleImprovementHead
 from vlasteer.improvement_ensemble import load_head
 from vlasteer.improvement_ensemble import new_head
-from vlasteer.improvement_head import ImprovementHeadConfig
 from vlasteer.improvement_head import MLPImprovementHead
+from vlasteer.improvement_head_config import ImprovementHeadConfig
 
 
 def _data(n=300, d=8, seed=0):

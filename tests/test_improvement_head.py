@@ -9,9 +9,9 @@ import torch
 from vlasteer.errors import ConfigError
 from vlasteer.errors import VlasteerError
 from vlasteer.improvement_head import ImprovementHead
-from vlasteer.improvement_head import ImprovementHeadConfig
 from vlasteer.improvement_head import MLPImprovementHead
 from vlasteer.improvement_head import pearson
+from vlasteer.improvement_head_config import ImprovementHeadConfig
 
 torch.set_num_threads(1)
 

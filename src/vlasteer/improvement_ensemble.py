@@ -27,10 +27,10 @@ import numpy as np
 from vlasteer.errors import VlasteerError
 from vlasteer.improvement_head import FORMAT as SINGLE_FORMAT
 from vlasteer.improvement_head import HeadFitResult
-from vlasteer.improvement_head import ImprovementHeadConfig
 from vlasteer.improvement_head import MLPImprovementHead
 from vlasteer.improvement_head import read_payload
 from vlasteer.improvement_head import save_payload
+from vlasteer.improvement_head_config import ImprovementHeadConfig
 
 FORMAT = "vlasteer.improvement_head_ensemble/1"
 

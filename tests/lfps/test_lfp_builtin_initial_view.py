@@ -1,5 +1,6 @@
 """The built-in LFP's first view (``initial_view``, ``sft.initial_view``): the agent view at the episode's
-first replan step as 16 more prompt tokens. It is read, taught, validated and saved; datasets, closed-loop
+first replan step as 16 more prompt tokens, or (``initial_fusion="channels"``) as three more input channels of
+the agent encoder's first convolution. It is read, taught, validated and saved; datasets, closed-loop
 rollouts and the asynchronous LFP hand it over; an LFP that does not read it is unchanged.
 
 The cue datasets have one noise image as every row's current view; only the first view says the subtask.
@@ -41,11 +42,12 @@ def initial_cued(n: int = 16, size: int = 32) -> LanguageDataset:
 
 
 @pytest.mark.slow
-def test_the_first_view_teaches_what_the_current_images_cannot():
+@pytest.mark.parametrize("fusion", ["tokens", "channels"])
+def test_the_first_view_teaches_what_the_current_images_cannot(fusion):
     ds = initial_cued()
     obs, tasks = ds.observations(range(4)), list(ds.task[:4])
     assert obs[INITIAL_IMAGE].shape == (4, 32, 32, 3)
-    with_first = BuiltinLFP(dataclasses.replace(SMALL, initial_view=True))
+    with_first = BuiltinLFP(dataclasses.replace(SMALL, initial_view=True, initial_fusion=fusion))
     with_first.train(ds, TRAIN, progress=False)
     assert with_first.generate(obs, tasks) == [ds.target[i] for i in range(4)]
     current_only = BuiltinLFP(SMALL)
@@ -183,3 +185,79 @@ def test_rollouts_hand_the_lfp_each_episodes_first_agent_view(source):
     ]
     # (current, first) per row; env 1's rows are +1
     assert rows == [(10, 10), (11, 11), (20, 10), (21, 11), (30, 10), (31, 11), (40, 10), (41, 41)]
+
+
+CHANNELS = dataclasses.replace(SMALL, initial_view=True, initial_fusion="channels")
+
+
+def test_fused_channels_start_as_the_lfp_without_a_first_view_and_add_no_prompt_tokens(tmp_path):
+    """Zero-initialised channels: an untrained LFP computes what it would without the first view, so every
+    other task's training starts where it did; the prompt keeps its length; the form is saved."""
+    ds = initial_cued(4)
+    obs, tasks = ds.observations(range(4)), [TASK] * 4
+    fused, plain = BuiltinLFP(CHANNELS), BuiltinLFP(SMALL)
+    current_only = {k: v for k, v in obs.items() if k != INITIAL_IMAGE}
+    np.testing.assert_allclose(fused.features(obs, tasks), plain.features(current_only, tasks), atol=1e-6)
+    a, b = fused.net.state_dict(), plain.net.state_dict()
+    assert set(a) - set(b) == {"agent.fuse.weight"}
+    assert not a["agent.fuse.weight"].any()
+    for key in b:
+        assert bool((a[key] == b[key]).all()), key
+    import torch
+
+    def prompt_length(lfp, observations):
+        side = lfp._side(observations, 4)
+        return lfp._shared_memory(
+            observations["agent_image"], observations["wrist_image"], tasks, side
+        ).memory.shape[1]
+
+    assert prompt_length(fused, obs) == prompt_length(plain, current_only)
+    # once trained the first view matters, and through the agent encoder only
+    fused.train(ds, TrainConfig(max_steps=3, batch_size=4), progress=False)
+    assert fused.net.agent.fuse.weight.abs().sum() > 0
+    assert not hasattr(fused.net.wrist, "fuse")
+    swapped = dict(obs, **{INITIAL_IMAGE: obs[INITIAL_IMAGE][::-1].copy()})
+    assert not np.allclose(fused.features(obs, tasks), fused.features(swapped, tasks))
+    back = load(fused.save(tmp_path / "lfp"), device="cpu")
+    assert back.config.initial_fusion == "channels"
+    np.testing.assert_allclose(back.features(obs, tasks), fused.features(obs, tasks), atol=1e-6)
+    with torch.no_grad(), pytest.raises(ValueError, match="does not read one, or missing"):
+        fused.net.encode(
+            *(torch.zeros(1, 32, 32, 3, dtype=torch.uint8),) * 2,
+            torch.zeros(1, 2, dtype=torch.long),
+            torch.zeros(1, 2, dtype=torch.bool),
+        )
+
+
+def test_random_shifts_move_the_current_and_the_first_view_together():
+    """With augmentation the two views of a row are shifted by one offset, so "has the mug left its start
+    spot" stays a comparison of the same pixels."""
+    import torch
+
+    from vlasteer.lfps.builtin_net import ViewEncoder
+
+    enc = ViewEncoder(16, 32, augment_shift=4).train()
+    enc.fuse = torch.nn.Conv2d(3, 32, 5, stride=2, padding=2, bias=False)
+    seen = []
+    enc.net[0].register_forward_hook(lambda m, i, o: seen.append(i[0]))
+    enc.fuse.register_forward_hook(lambda m, i, o: seen.append(i[0]))
+    img = torch.from_numpy(np.random.default_rng(0).integers(0, 256, (3, 32, 32, 3), dtype=np.uint8))
+    torch.manual_seed(0)
+    enc(img, img.clone())
+    current, first = seen
+    assert torch.equal(current, first)  # one image as both views: identical after the shift
+    torch.manual_seed(0)
+    enc(img, img.clone())
+    assert torch.equal(seen[2], current)  # the shift draws from torch's seeded generator
+
+
+def test_the_fusion_needs_the_first_view_and_one_of_its_two_names():
+    with pytest.raises(ConfigError, match="initial_view is off"):
+        dataclasses.replace(SMALL, initial_fusion="channels")
+    with pytest.raises(ConfigError, match="'tokens' or 'channels'"):
+        dataclasses.replace(SMALL, initial_view=True, initial_fusion="pixels")
+    from vlasteer.phases.schema import SFTConfig
+
+    with pytest.raises(ConfigError, match=r"set sft\.initial_view too"):
+        SFTConfig(initial_fusion="channels")
+    assert SFTConfig(initial_view=True, initial_fusion="channels").initial_fusion == "channels"

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from vlasteer.improvement_head import ImprovementHeadConfig
+from vlasteer.improvement_head_config import ImprovementHeadConfig
 from vlasteer.phases.fit_head import context_validation
 from vlasteer.phases.fit_head import rft_label_rows
 from vlasteer.phases.fit_head import specs_of

@@ -38,7 +38,7 @@ if _MISSING:
 
 from vlasteer.envs.registry import LiberoEnvOptions  # noqa: E402
 from vlasteer.errors import VlasteerError  # noqa: E402
-from vlasteer.improvement_head import ImprovementHeadConfig  # noqa: E402
+from vlasteer.improvement_head_config import ImprovementHeadConfig  # noqa: E402
 from vlasteer.lfp_train_config import train_preset  # noqa: E402
 from vlasteer.phases.best_arm_config import BestArmConfig  # noqa: E402
 from vlasteer.phases.presets import PRESETS  # noqa: E402

@@ -196,7 +196,7 @@ def test_a_libero_snapshot_round_trips_without_importing_the_simulator(tmp_path:
 
 
 def test_stage_seed_blocks_never_overlap_each_other_or_the_vla_training_seeds() -> None:
-    from vlasteer.vlas.builtin.train import TRAIN_SEED_SPACE
+    from vlasteer.vlas.builtin.train_config import TRAIN_SEED_SPACE
 
     stages = ("exp", "search", "rft", "calibrate", "evaluate", "fit_head")
     firsts = sorted(stage_seed(s, 0, "evaluation") for s in stages)

@@ -27,7 +27,7 @@ from vlasteer.phases.rundir import stage_config
 from vlasteer.phases.rundir import stage_seed
 from vlasteer.phases.schema import SEED_BLOCKS
 from vlasteer.phases.snapshot import load_snapshot
-from vlasteer.vlas.builtin.train import TRAIN_SEED_SPACE
+from vlasteer.vlas.builtin.train_config import TRAIN_SEED_SPACE
 
 
 def test_every_stage_range_of_every_block_and_run_seed_is_disjoint_from_every_other() -> None:

@@ -44,7 +44,7 @@ from vlasteer.phases.rundir import require
 from vlasteer.phases.rundir import stage_config
 
 if TYPE_CHECKING:
-    from vlasteer.improvement_head import ImprovementHeadConfig
+    from vlasteer.improvement_head_config import ImprovementHeadConfig
 
 
 def specs_of(rows: Sequence[dict]) -> list[EpisodeSpec]:

@@ -20,7 +20,7 @@ import os
 from dataclasses import replace
 from pathlib import Path
 
-from vlasteer.improvement_head import ImprovementHeadConfig
+from vlasteer.improvement_head_config import ImprovementHeadConfig
 from vlasteer.lfp_train_config import train_preset
 from vlasteer.phases.best_arm_config import BestArmConfig
 from vlasteer.phases.schema import CalibrateConfig

@@ -105,7 +105,7 @@ def stage_seed(stage: str, seed: int, block: str) -> int:
     Evaluation gives ``TRAIN_SEED_SPACE + 1e6 * (1 + seed) + 1e5 * STAGE_SLOT[stage]``, the seeds every
     run used before seed blocks were named; the other blocks shift that by their ``BLOCK_OFFSET``.
     """
-    from vlasteer.vlas.builtin.train import TRAIN_SEED_SPACE
+    from vlasteer.vlas.builtin.train_config import TRAIN_SEED_SPACE
 
     check_run_seed(seed)
     return block_seed(

@@ -32,7 +32,7 @@ from vlasteer.envs.registry import LiberoEnvOptions
 from vlasteer.envs.registry import get_benchmark
 from vlasteer.errors import ConfigError
 from vlasteer.errors import check_name
-from vlasteer.improvement_head import ImprovementHeadConfig
+from vlasteer.improvement_head_config import ImprovementHeadConfig
 from vlasteer.lfp_train_config import TrainConfig
 from vlasteer.lfp_train_config import train_preset
 from vlasteer.phases.schema_checks import check_names as _check_names

@@ -8,7 +8,7 @@ from vlasteer.errors import UnknownNameError
 from vlasteer.vlas.builtin.probe import format_table
 from vlasteer.vlas.builtin.probe import make_jobs
 from vlasteer.vlas.builtin.probe import summarize
-from vlasteer.vlas.builtin.train import TRAIN_SEED_SPACE
+from vlasteer.vlas.builtin.train_config import TRAIN_SEED_SPACE
 
 
 def test_jobs_cover_every_variant_on_the_same_held_out_seeds() -> None:

@@ -12,9 +12,9 @@ from vlasteer.errors import ConfigError
 from vlasteer.errors import VlasteerError
 from vlasteer.vlas.builtin import load_builtin_vla
 from vlasteer.vlas.builtin.policy import save_checkpoint
-from vlasteer.vlas.builtin.train import PRESETS
-from vlasteer.vlas.builtin.train import VLATrainConfig
 from vlasteer.vlas.builtin.train import train
+from vlasteer.vlas.builtin.train_config import PRESETS
+from vlasteer.vlas.builtin.train_config import VLATrainConfig
 
 torch.set_num_threads(1)
 

@@ -35,7 +35,7 @@ from vlasteer.rollouts.language_sources import OracleSubtasks
 from vlasteer.rollouts.language_sources import TaskInstruction
 from vlasteer.rollouts.rollout import run_episodes
 from vlasteer.vla import VLA
-from vlasteer.vlas.builtin.train import TRAIN_SEED_SPACE
+from vlasteer.vlas.builtin.train_config import TRAIN_SEED_SPACE
 
 
 @dataclass(frozen=True)
