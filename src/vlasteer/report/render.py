@@ -1,4 +1,4 @@
-"""The report's HTML and markdown: the experiment catalogue, cell formatting, CSS and both renderers.
+"""The report's HTML and markdown: the experiment catalogue, CSS and both renderers (cell formatting: ``tables.py``).
 
 ``build.build_report`` gathers a run's experiments, claims, plots and clips into a ``Context`` and hands
 it to ``render_html`` (one self-contained file: CSS inline, every image a data URI, no script) and
@@ -9,13 +9,10 @@ from __future__ import annotations
 
 import base64
 import datetime
-import html
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from dataclasses import field
 from pathlib import Path
-from typing import Any
 
 from vlasteer.report.claims import CONTRADICTED
 from vlasteer.report.claims import HELD
@@ -25,9 +22,12 @@ from vlasteer.report.claims import VERDICTS
 from vlasteer.report.claims import Claim
 from vlasteer.report.media import Clip
 from vlasteer.report.media import size_mb
-from vlasteer.results import Cell
+from vlasteer.report.tables import escape
+from vlasteer.report.tables import inline_code
+from vlasteer.report.tables import md_cell
+from vlasteer.report.tables import table_html
+from vlasteer.report.tables import table_md
 from vlasteer.results import Experiment
-from vlasteer.results import Table
 
 # id -> (title, where it is in the paper, how to produce it)
 EXPERIMENTS: dict[str, tuple[str, str, str]] = {
@@ -94,90 +94,8 @@ VERDICT_CLASS = {HELD: "held", NOT_RESOLVED: "unresolved", CONTRADICTED: "failed
 # -- formatting -------------------------------------------------------------------------------------------
 
 
-def format_value(value: Any, percent: bool) -> str:
-    """A table entry as text: cells as mean ± s.e., rates in percent when the table is in percent."""
-    if isinstance(value, Cell):
-        if percent:
-            return value.format(percent=True)
-        if value.mean is None or not math.isfinite(value.mean):
-            return "n/a"
-        digits = _digits(value.mean, value.se)
-        text = f"{value.mean:.{digits}f}"
-        return text + (f" ± {value.se:.{digits}f}" if value.se else "")
-    if isinstance(value, bool) or value is None:
-        return "—" if value is None else str(value)
-    if isinstance(value, int):
-        return str(value)
-    if isinstance(value, float):
-        if not math.isfinite(value):
-            return "n/a"
-        if percent and abs(value) <= 1.0:
-            return f"{100 * value:.1f}"
-        return f"{value:.{_digits(value, 0.0)}f}"
-    return str(value)
-
-
-def _digits(mean: float, se: float) -> int:
-    """Decimals that show the standard error's leading digit (1 to 3), so 0.80 ± 0.02 is not 0.8 ± 0.0."""
-    ref = se if se and math.isfinite(se) and se > 0 else abs(mean)
-    if ref == 0 or not math.isfinite(ref):
-        return 1
-    return int(min(3, max(1, -math.floor(math.log10(ref)) + (0 if se else 1))))
-
-
-def _is_text(value: Any) -> bool:
-    return isinstance(value, str) and value not in ("—", "-", "n/a")
-
-
-def _h(text: Any) -> str:
-    return html.escape(str(text))
-
-
-def _md(text: Any) -> str:
-    return str(text).replace("|", "\\|").replace("\n", " ")
-
-
-def _inline_code(text: str) -> str:
-    """`x` spans in the how-to-run text as <code> (HTML-escaped)."""
-    parts = _h(text).split("`")
-    return "".join(f"<code>{p}</code>" if i % 2 else p for i, p in enumerate(parts))
-
-
 def _data_uri(path: Path, mime: str) -> str:
     return f"data:{mime};base64,{base64.b64encode(path.read_bytes()).decode('ascii')}"
-
-
-def table_html(table: Table) -> str:
-    unit = " (%)" if table.percent and "%" not in table.title else ""
-    head = "".join(f"<th>{_h(c)}</th>" for c in table.columns)
-    body = "".join(
-        "<tr>"
-        + f"<th scope='row'>{_h(row[0])}</th>"
-        + "".join(
-            f"<td{' class=text' if _is_text(v) else ''}>{_h(format_value(v, table.percent))}</td>"
-            for v in row[1:]
-        )
-        + "</tr>"
-        for row in table.rows
-    )
-    cap = f"<p class='caption'>{_h(table.caption)}</p>" if table.caption else ""
-    return (
-        f"<table><caption>{_h(table.title)}{unit}</caption><thead><tr>{head}</tr></thead>"
-        f"<tbody>{body}</tbody></table>{cap}"
-    )
-
-
-def table_md(table: Table) -> str:
-    unit = " (%)" if table.percent and "%" not in table.title else ""
-    lines = [f"**{_md(table.title)}{unit}**", ""]
-    lines.append("| " + " | ".join(_md(c) for c in table.columns) + " |")
-    lines.append("|" + "|".join("---" for _ in table.columns) + "|")
-    for row in table.rows:
-        cells = [_md(row[0])] + [_md(format_value(v, table.percent)) for v in row[1:]]
-        lines.append("| " + " | ".join(cells) + " |")
-    if table.caption:
-        lines += ["", f"*{_md(table.caption)}*"]
-    return "\n".join(lines)
 
 
 CSS = """
@@ -237,21 +155,21 @@ def render_html(ctx: Context) -> str:
     now = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     parts = [
         "<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>",
-        f"<title>vlasteer report: {_h(ctx.run_dir.name)}</title><style>{CSS}</style></head><body>",
+        f"<title>vlasteer report: {escape(ctx.run_dir.name)}</title><style>{CSS}</style></head><body>",
         "<h1>vlasteer report</h1>",
-        f"<p class='meta'>run <code>{_h(ctx.run_dir)}</code> · generated {now} from stored results "
-        f"(<code>vlasteer report --run {_h(ctx.run_dir)}</code> rebuilds it)</p>",
-        f"<p class='meta'>{_h(ctx.provenance)}</p>",
+        f"<p class='meta'>run <code>{escape(ctx.run_dir)}</code> · generated {now} from stored results "
+        f"(<code>vlasteer report --run {escape(ctx.run_dir)}</code> rebuilds it)</p>",
+        f"<p class='meta'>{escape(ctx.provenance)}</p>",
     ]
     if ctx.fixture:
-        parts.append(f"<p class='banner'><b>Synthetic fixture.</b> {_h(FIXTURE_BANNER)}</p>")
+        parts.append(f"<p class='banner'><b>Synthetic fixture.</b> {escape(FIXTURE_BANNER)}</p>")
     counts = _counts(ctx.claims)
     present = ", ".join(ctx.ids) or "none"
     parts.append(
         "<p class='summary'>"
-        f"<span>experiments in this run: <b>{_h(present)}</b></span>"
-        + (f"<span>not run: <b>{_h(', '.join(ctx.missing))}</b></span>" if ctx.missing else "")
-        + "".join(f"<span class='badge {VERDICT_CLASS[v]}'>{counts[v]} {_h(v)}</span>" for v in VERDICTS)
+        f"<span>experiments in this run: <b>{escape(present)}</b></span>"
+        + (f"<span>not run: <b>{escape(', '.join(ctx.missing))}</b></span>" if ctx.missing else "")
+        + "".join(f"<span class='badge {VERDICT_CLASS[v]}'>{counts[v]} {escape(v)}</span>" for v in VERDICTS)
         + "</p>"
     )
     # Claims.
@@ -264,16 +182,16 @@ def render_html(ctx: Context) -> str:
     )
     for q, text in QUESTIONS.items():
         rows = [c for c in ctx.claims if c.question == q]
-        parts.append(f"<h3>{_h(q)}: {_h(text)}</h3><table class='claims'><thead><tr>")
+        parts.append(f"<h3>{escape(q)}: {escape(text)}</h3><table class='claims'><thead><tr>")
         parts.append(
             "<th>Claim</th><th>Verdict</th><th>Numbers on this run</th><th>Rule</th></tr></thead><tbody>"
         )
         for c in rows:
             parts.append(
-                f"<tr id='claim-{_h(c.id)}'><td>{_h(c.statement)}</td>"
-                f"<td><span class='badge {VERDICT_CLASS[c.verdict]}'>{_h(c.verdict)}</span></td>"
-                f"<td class='ev'>{_h(c.evidence)} <span class='meta'>({_h(', '.join(c.experiments))})</span></td>"
-                f"<td class='rule'>{_h(c.rule)}</td></tr>"
+                f"<tr id='claim-{escape(c.id)}'><td>{escape(c.statement)}</td>"
+                f"<td><span class='badge {VERDICT_CLASS[c.verdict]}'>{escape(c.verdict)}</span></td>"
+                f"<td class='ev'>{escape(c.evidence)} <span class='meta'>({escape(', '.join(c.experiments))})</span></td>"
+                f"<td class='rule'>{escape(c.rule)}</td></tr>"
             )
         parts.append("</tbody></table>")
     # Experiments.
@@ -281,29 +199,29 @@ def render_html(ctx: Context) -> str:
         title, paper, how = EXPERIMENTS.get(eid, ("", "", ""))
         exp = ctx.exps.get(eid)
         heading = exp.title if exp is not None and exp.title else title
-        parts.append(f"<h2 id='{_h(eid)}'>{_h(eid)} · {_h(heading)}</h2>")
+        parts.append(f"<h2 id='{escape(eid)}'>{escape(eid)} · {escape(heading)}</h2>")
         if paper:
-            parts.append(f"<p class='paper'>In the paper: {_h(paper)}</p>")
+            parts.append(f"<p class='paper'>In the paper: {escape(paper)}</p>")
         if eid in ctx.unreadable:
             parts.append(
-                f"<div class='notrun'><b>Unreadable:</b> metrics/{_h(eid)}.json could not be read "
-                f"({_h(ctx.unreadable[eid])}). Rerun the stage that writes it.</div>"
+                f"<div class='notrun'><b>Unreadable:</b> metrics/{escape(eid)}.json could not be read "
+                f"({escape(ctx.unreadable[eid])}). Rerun the stage that writes it.</div>"
             )
         if exp is None:
             parts.append(
-                f"<div class='notrun' id='notrun-{_h(eid)}'><b>Not run in this run.</b> "
-                f"How to run it: {_inline_code(how)} Then rebuild this report with "
-                f"<code>vlasteer report --run {_h(ctx.run_dir)}</code>.</div>"
+                f"<div class='notrun' id='notrun-{escape(eid)}'><b>Not run in this run.</b> "
+                f"How to run it: {inline_code(how)} Then rebuild this report with "
+                f"<code>vlasteer report --run {escape(ctx.run_dir)}</code>.</div>"
             )
             continue
         if exp.notes:
-            parts.append("<ul class='notes'>" + "".join(f"<li>{_h(n)}</li>" for n in exp.notes) + "</ul>")
+            parts.append("<ul class='notes'>" + "".join(f"<li>{escape(n)}</li>" for n in exp.notes) + "</ul>")
         if not exp.tables:
             parts.append("<div class='notrun'>This experiment stored no tables.</div>")
         parts += [table_html(t) for t in exp.tables]
         if eid in ctx.plots:
             parts.append(
-                f"<p><img class='plot' alt='{_h(eid)} plot' src='{_data_uri(ctx.plots[eid], 'image/png')}'></p>"
+                f"<p><img class='plot' alt='{escape(eid)} plot' src='{_data_uri(ctx.plots[eid], 'image/png')}'></p>"
             )
         elif eid in _plotted():
             parts.append("<div class='notrun'>No plot: the stored results lack the series it needs.</div>")
@@ -321,19 +239,17 @@ def render_html(ctx: Context) -> str:
         for clip in ctx.clips:
             mb = size_mb(clip.path)
             if clip.path.suffix == ".gif" and mb <= ctx.max_inline_mb:
-                media = f"<img alt='{_h(clip.title)}' src='{_data_uri(clip.path, 'image/gif')}'>"
+                media = f"<img alt='{escape(clip.title)}' src='{_data_uri(clip.path, 'image/gif')}'>"
             else:
                 rel = _relative(clip.path, ctx.out)
-                media = (
-                    f"<p><a href='{_h(rel)}'>{_h(clip.path.name)}</a> ({mb:.1f} MB, linked, not inlined)</p>"
-                )
+                media = f"<p><a href='{escape(rel)}'>{escape(clip.path.name)}</a> ({mb:.1f} MB, linked, not inlined)</p>"
             parts.append(
-                f"<div class='clip'><b>{_h(clip.title)}</b><br>{media}<p>{_h(clip.caption)}</p></div>"
+                f"<div class='clip'><b>{escape(clip.title)}</b><br>{media}<p>{escape(clip.caption)}</p></div>"
             )
         parts.append("</div>")
     if ctx.stages:
         parts.append("<h2 id='stages'>Stages of this run</h2><table><tbody>")
-        parts += [f"<tr><th scope='row'>{_h(s)}</th><td>{_h(t)}</td></tr>" for s, t in ctx.stages]
+        parts += [f"<tr><th scope='row'>{escape(s)}</th><td>{escape(t)}</td></tr>" for s, t in ctx.stages]
         parts.append("</tbody></table>")
     parts.append("</body></html>")
     return "\n".join(parts)
@@ -379,7 +295,7 @@ def render_markdown(ctx: Context) -> str:
         ]
         for c in (c for c in ctx.claims if c.question == q):
             lines.append(
-                f"| {_md(c.statement)} | **{c.verdict}** | {_md(c.evidence)} ({', '.join(c.experiments)}) | {_md(c.rule)} |"
+                f"| {md_cell(c.statement)} | **{c.verdict}** | {md_cell(c.evidence)} ({', '.join(c.experiments)}) | {md_cell(c.rule)} |"
             )
         lines.append("")
     for eid in [*EXPERIMENTS, *(e for e in ctx.ids if e not in EXPERIMENTS)]:
@@ -412,6 +328,6 @@ def render_markdown(ctx: Context) -> str:
         ]
     if ctx.stages:
         lines += ["## Stages of this run", "", "| stage | |", "|---|---|"]
-        lines += [f"| {_md(s)} | {_md(t)} |" for s, t in ctx.stages]
+        lines += [f"| {md_cell(s)} | {md_cell(t)} |" for s, t in ctx.stages]
         lines.append("")
     return "\n".join(lines)
