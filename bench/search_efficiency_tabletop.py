@@ -58,7 +58,7 @@ from vlasteer.config import write_json
 from vlasteer.phases.search_pools import TabletopSearchArgs
 from vlasteer.phases.search_replay import e8_tabletop
 from vlasteer.phases.search_replay import e8_tabletop_record
-from vlasteer.phases.search_replay import plot
+from vlasteer.phases.search_replay_plot import plot
 
 
 def _print(result: Mapping[str, Any], args: TabletopSearchArgs) -> None:

@@ -26,9 +26,9 @@ from vlasteer.phases.search_replay import e8_tabletop
 from vlasteer.phases.search_replay import e8_tabletop_record
 from vlasteer.phases.search_replay import methods
 from vlasteer.phases.search_replay import paper_sh_name
-from vlasteer.phases.search_replay import plot
 from vlasteer.phases.search_replay import repeated_searches
 from vlasteer.phases.search_replay import truth_of
+from vlasteer.phases.search_replay_plot import plot
 from vlasteer.testing.fakes import PointReachEnv
 from vlasteer.testing.fakes import PromptedPointVLA
 
