@@ -207,13 +207,20 @@ def test_the_report_notes_each_lfp_setting_beyond_the_paper_that_a_run_turned_on
     assert all(n.startswith("Beyond the paper") for n in notes)
     assert "50%" in notes[1]
     assert "3 times" in notes[2]
+    (tokens,) = lfp_notes(SFTConfig(initial_view=True))
+    (channels,) = lfp_notes(SFTConfig(initial_view=True, initial_fusion="channels"))
+    assert "sft.initial_view" in tokens
+    assert "prompt tokens" in tokens
+    assert "input channels of the agent encoder" in channels
 
 
+@pytest.mark.parametrize("fusion", ["tokens", "channels"])
 def test_with_initial_view_every_row_holds_its_episodes_first_view_and_every_lfp_reads_it(
-    tmp_path: Path,
+    tmp_path: Path, fusion: str
 ) -> None:
     """``sft.initial_view``: each D_nar and round row carries the agent view of its episode's first replan step,
-    π^Base and every π^SFT read it, and the rounds' closed-loop rollouts (which hand it over) run."""
+    π^Base and every π^SFT read it in the configured form, and the rounds' closed-loop rollouts (which hand it
+    over) run."""
     from vlasteer.errors import VlasteerError
     from vlasteer.language_policy import load
     from vlasteer.phases.narrate import collect_exp
@@ -223,7 +230,9 @@ def test_with_initial_view_every_row_holds_its_episodes_first_view_and_every_lfp
     from vlasteer.phases.sft import run_sft
 
     cfg = _tiny(tmp_path / "run", rounds=1)
-    run = open_run(dataclasses.replace(cfg, sft=dataclasses.replace(cfg.sft, initial_view=True)))
+    run = open_run(
+        dataclasses.replace(cfg, sft=dataclasses.replace(cfg.sft, initial_view=True, initial_fusion=fusion))
+    )
     collect_exp(run)
     narrate(run)
     d_nar = LanguageDataset.load(run.dataset("nar"))
@@ -235,7 +244,10 @@ def test_with_initial_view_every_row_holds_its_episodes_first_view_and_every_lfp
         np.testing.assert_array_equal(d_nar.initial_image[i], steps["agent_image"][0])
     run_sft(run)
     for name in ("base", "sft_round0", "sft"):
-        assert load(run.checkpoint(name), device="cpu").config.initial_view is True, name
+        lfp = load(run.checkpoint(name), device="cpu")
+        assert lfp.config.initial_view is True, name
+        assert lfp.config.initial_fusion == fusion, name
+        assert hasattr(lfp.net.agent, "fuse") == (fusion == "channels"), name
     r1 = LanguageDataset.load(run.dataset("nar_round1"))
     assert r1.initial_image is not None
     assert len(r1) > len(d_nar)
