@@ -13,8 +13,8 @@ from vlasteer.vlas.openpi import TabletopAdapter
 from vlasteer.vlas.openpi import clean_prompt
 from vlasteer.vlas.openpi import get_adapter
 from vlasteer.vlas.openpi import make_tabletop_example
-from vlasteer.vlas.openpi.adapters import libero_state
-from vlasteer.vlas.openpi.adapters import quat_to_axis_angle
+from vlasteer.vlas.openpi.request_parts import libero_state
+from vlasteer.vlas.openpi.request_parts import quat_to_axis_angle
 
 
 def _marker_image(size: int, row: int, col: int) -> np.ndarray:

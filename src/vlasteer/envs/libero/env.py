@@ -62,6 +62,7 @@ from vlasteer.envs.libero.viewpoint import ModelVisuals
 from vlasteer.errors import ConfigError
 from vlasteer.errors import VlasteerError
 from vlasteer.errors import check_name
+from vlasteer.vlas.openpi.request_parts import libero_state
 
 ACTION_DIM = 7
 WAIT_ACTION = np.array([0.0] * 6 + [-1.0], dtype=np.float32)
@@ -168,23 +169,6 @@ class _Slot:
         self.env = None
         self.bddl_path = None
         self.visuals = ModelVisuals()
-
-
-def quat_to_axis_angle(quat_xyzw: np.ndarray) -> np.ndarray:
-    """robosuite's (x, y, z, w) quaternion -> axis-angle (3,), as openpi's LIBERO example computes it."""
-    quat = np.asarray(quat_xyzw, dtype=np.float64)
-    w = float(np.clip(quat[3], -1.0, 1.0))
-    den = np.sqrt(1.0 - w * w)
-    if np.isclose(den, 0.0):
-        return np.zeros(3)
-    return quat[:3] * 2.0 * np.arccos(w) / den
-
-
-def libero_state(obs: Mapping[str, np.ndarray]) -> np.ndarray:
-    """The 8-d state from one robosuite observation dict."""
-    return np.concatenate(
-        [obs["robot0_eef_pos"], quat_to_axis_angle(obs["robot0_eef_quat"]), obs["robot0_gripper_qpos"]]
-    ).astype(np.float32)
 
 
 def _reset_grippers(problem_env) -> None:
@@ -427,7 +411,8 @@ class LiberoVecEnv:
             # robosuite returns OpenGL's bottom-up rows; [::-1, ::-1] is openpi's 180-degree rotation.
             agent[row] = sim.render(camera_name=AGENT_CAMERA, width=size, height=size)[::-1, ::-1]
             wrist[row] = sim.render(camera_name=WRIST_CAMERA, width=size, height=size)[::-1, ::-1]
-            state[row] = libero_state(slot.obs)
+            o = slot.obs
+            state[row] = libero_state(o["robot0_eef_pos"], o["robot0_eef_quat"], o["robot0_gripper_qpos"])
         return {"agent_image": agent, "wrist_image": wrist, "state": state}
 
     def info(self, env_id: int) -> EnvInfo:

@@ -13,7 +13,6 @@ from vlasteer.vlas.openpi.adapters import DroidAdapter
 from vlasteer.vlas.openpi.adapters import LiberoAdapter
 from vlasteer.vlas.openpi.adapters import ObservationAdapter
 from vlasteer.vlas.openpi.adapters import TabletopAdapter
-from vlasteer.vlas.openpi.adapters import clean_prompt
 from vlasteer.vlas.openpi.adapters import get_adapter
 from vlasteer.vlas.openpi.adapters import make_droid_example
 from vlasteer.vlas.openpi.adapters import make_libero_example
@@ -22,6 +21,7 @@ from vlasteer.vlas.openpi.client import OpenPIVLA
 from vlasteer.vlas.openpi.client import connect
 from vlasteer.vlas.openpi.client_config import OpenPIClientConfig
 from vlasteer.vlas.openpi.protocol import check_health
+from vlasteer.vlas.openpi.request_parts import clean_prompt
 from vlasteer.vlas.openpi.server import PolicyServer
 
 __all__ = [

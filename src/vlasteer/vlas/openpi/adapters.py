@@ -23,114 +23,23 @@ language means the VLA's left.
 
 from __future__ import annotations
 
-import re
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
 from typing import Protocol
 from typing import runtime_checkable
 
 import numpy as np
-from openpi_client import image_tools
 
 from vlasteer.environment import Observation
-from vlasteer.errors import ConfigError
 from vlasteer.errors import VlasteerError
 from vlasteer.errors import check_name
-
-Request = dict[str, Any]
-"""One openpi request: key -> unbatched array, plus ``"prompt"`` -> str."""
-
-_PROMPT_SPACES = re.compile(r"[_\s]+")
-
-
-def clean_prompt(prompt: str) -> str:
-    """One clean line, as pi0.5's tokenizer sees it: ``_`` and newlines become spaces.
-
-    Runs of whitespace collapse to one space so that what we log is what the model reads.
-    pi0.5 also truncates at 200 tokens; that happens in the server's tokenizer, not here.
-    """
-    if not isinstance(prompt, str):
-        raise VlasteerError(f"prompts must be strings, got {type(prompt).__name__}: {prompt!r}")
-    return _PROMPT_SPACES.sub(" ", prompt).strip()
-
-
-def quat_to_axis_angle(quat: np.ndarray) -> np.ndarray:
-    """(..., 4) quaternions in robosuite's (x, y, z, w) order -> (..., 3) axis-angle vectors.
-
-    Same convention as robosuite's ``quat2axisangle`` (which openpi's LIBERO example uses): the
-    angle is ``2 acos(w)`` with w clipped to [-1, 1], and a near-zero rotation maps to zeros.
-    """
-    quat = np.asarray(quat, dtype=np.float64)
-    if quat.shape[-1] != 4:
-        raise VlasteerError(f"quaternions need a last axis of 4 (x, y, z, w), got shape {quat.shape}")
-    w = np.clip(quat[..., 3], -1.0, 1.0)
-    den = np.sqrt(1.0 - w * w)
-    angle = 2.0 * np.arccos(w)
-    safe = ~np.isclose(den, 0.0)
-    scale = np.where(safe, angle / np.where(safe, den, 1.0), 0.0)
-    return quat[..., :3] * scale[..., None]
-
-
-def libero_state(eef_pos: np.ndarray, eef_quat: np.ndarray, gripper_qpos: np.ndarray) -> np.ndarray:
-    """openpi's 8-d LIBERO state (B, 8) from robosuite's ``robot0_eef_pos`` (B, 3),
-    ``robot0_eef_quat`` (B, 4, xyzw) and ``robot0_gripper_qpos`` (B, 2)."""
-    eef_pos = np.asarray(eef_pos, dtype=np.float64)
-    gripper_qpos = np.asarray(gripper_qpos, dtype=np.float64)
-    state = np.concatenate([eef_pos, quat_to_axis_angle(eef_quat), gripper_qpos], axis=-1)
-    if state.shape[-1] != 8:
-        raise VlasteerError(
-            f"LIBERO state must be eef_pos (3) + axis-angle (3) + gripper_qpos (2) = 8 values, got {state.shape[-1]}"
-        )
-    return state.astype(np.float32)
-
-
-def batch_size_of(observations: Observation, prompts: Sequence[str]) -> int:
-    """B, after checking that every array and the prompts agree on it."""
-    if not isinstance(observations, dict) or not observations:
-        raise VlasteerError("observations must be a non-empty dict of batched arrays (name -> (B, ...))")
-    if isinstance(prompts, str):
-        raise VlasteerError("prompts must be a sequence of B strings, not one string; wrap it in a list")
-    sizes = {name: np.shape(value)[0] if np.ndim(value) else None for name, value in observations.items()}
-    if None in sizes.values() or len(set(sizes.values())) != 1:
-        raise VlasteerError(f"every observation array needs the same leading batch axis B; got {sizes}")
-    batch = next(iter(sizes.values()))
-    if len(prompts) != batch:
-        raise VlasteerError(
-            f"got {len(prompts)} prompts for a batch of B={batch} observations; pass one per row"
-        )
-    return int(batch)
-
-
-def _get(observations: Observation, key: str, adapter: str, field: str) -> np.ndarray:
-    if key not in observations:
-        raise VlasteerError(
-            f"the {adapter} adapter reads {key!r} but the observation has {sorted(observations)}; "
-            f"set {field}= to the right key"
-        )
-    return np.asarray(observations[key])
-
-
-def _images(images: np.ndarray, size: int, rotate_180: bool, name: str) -> np.ndarray:
-    """(B, H, W, 3) float or uint8 -> (B, size, size, 3) uint8, optionally rotated by 180 degrees."""
-    if images.ndim != 4 or images.shape[-1] != 3:
-        raise VlasteerError(f"{name} must be (B, H, W, 3) RGB images, got shape {images.shape}")
-    # uint8 first: PIL cannot resize float arrays, and openpi sends uint8 to save bandwidth.
-    images = image_tools.convert_to_uint8(images)
-    if images.dtype != np.uint8:
-        images = np.clip(images, 0, 255).astype(np.uint8)
-    if rotate_180:
-        images = images[:, ::-1, ::-1]
-    return np.ascontiguousarray(image_tools.resize_with_pad(np.ascontiguousarray(images), size, size))
-
-
-def _split(batched: dict[str, np.ndarray], prompts: Sequence[str]) -> list[Request]:
-    requests = []
-    for i, prompt in enumerate(prompts):
-        request: Request = {key: np.ascontiguousarray(value[i]) for key, value in batched.items()}
-        request["prompt"] = clean_prompt(prompt)
-        requests.append(request)
-    return requests
+from vlasteer.vlas.openpi.request_parts import Request
+from vlasteer.vlas.openpi.request_parts import batch_size_of
+from vlasteer.vlas.openpi.request_parts import check_image_size
+from vlasteer.vlas.openpi.request_parts import libero_state
+from vlasteer.vlas.openpi.request_parts import observation_array
+from vlasteer.vlas.openpi.request_parts import request_images
+from vlasteer.vlas.openpi.request_parts import split_requests
 
 
 @runtime_checkable
@@ -152,11 +61,6 @@ class ObservationAdapter(Protocol):
     def make_example(self, batch_size: int = 1, seed: int = 0) -> Observation:
         """A fake batched observation in this adapter's input format."""
         ...
-
-
-def _check_size(size: int) -> None:
-    if size < 8:
-        raise ConfigError(f"image_size must be at least 8 pixels, got {size}; openpi policies use 224")
 
 
 @dataclass(frozen=True)
@@ -183,7 +87,7 @@ class LiberoAdapter:
     default_replan_steps = 5
 
     def __post_init__(self) -> None:
-        _check_size(self.image_size)
+        check_image_size(self.image_size)
 
     def vla_view(self, observations: Observation) -> Observation:
         """The images as the VLA sees them, batched: ``agent_image``, ``wrist_image`` (B, S, S, 3) uint8.
@@ -191,14 +95,14 @@ class LiberoAdapter:
         Show these to the LFP and the narrator so that left and right agree with the VLA's.
         """
         return {
-            "agent_image": _images(
-                _get(observations, self.image_key, "LIBERO", "image_key"),
+            "agent_image": request_images(
+                observation_array(observations, self.image_key, "LIBERO", "image_key"),
                 self.image_size,
                 self.rotate_180,
                 "image",
             ),
-            "wrist_image": _images(
-                _get(observations, self.wrist_image_key, "LIBERO", "wrist_image_key"),
+            "wrist_image": request_images(
+                observation_array(observations, self.wrist_image_key, "LIBERO", "wrist_image_key"),
                 self.image_size,
                 self.rotate_180,
                 "wrist image",
@@ -229,7 +133,7 @@ class LiberoAdapter:
     def to_requests(self, observations: Observation, prompts: Sequence[str]) -> list[Request]:
         batch_size_of(observations, prompts)
         view = self.vla_view(observations)
-        return _split(
+        return split_requests(
             {
                 "observation/image": view["agent_image"],
                 "observation/wrist_image": view["wrist_image"],
@@ -298,7 +202,7 @@ class DroidAdapter:
     default_replan_steps = 8
 
     def __post_init__(self) -> None:
-        _check_size(self.image_size)
+        check_image_size(self.image_size)
 
     def _joints_and_gripper(self, observations: Observation) -> tuple[np.ndarray, np.ndarray]:
         if self.joint_position_key in observations and self.gripper_position_key in observations:
@@ -327,13 +231,16 @@ class DroidAdapter:
     def to_requests(self, observations: Observation, prompts: Sequence[str]) -> list[Request]:
         batch_size_of(observations, prompts)
         joints, gripper = self._joints_and_gripper(observations)
-        return _split(
+        return split_requests(
             {
-                "observation/exterior_image_1_left": _images(
-                    _get(observations, self.image_key, "DROID", "image_key"), self.image_size, False, "image"
+                "observation/exterior_image_1_left": request_images(
+                    observation_array(observations, self.image_key, "DROID", "image_key"),
+                    self.image_size,
+                    False,
+                    "image",
                 ),
-                "observation/wrist_image_left": _images(
-                    _get(observations, self.wrist_image_key, "DROID", "wrist_image_key"),
+                "observation/wrist_image_left": request_images(
+                    observation_array(observations, self.wrist_image_key, "DROID", "wrist_image_key"),
                     self.image_size,
                     False,
                     "wrist image",
@@ -379,7 +286,7 @@ class TabletopAdapter:
             raise VlasteerError(
                 "an observation array may not be called 'prompt'; that key carries the instruction"
             )
-        return _split({key: np.asarray(value) for key, value in observations.items()}, prompts)
+        return split_requests({key: np.asarray(value) for key, value in observations.items()}, prompts)
 
     def make_example(self, batch_size: int = 1, seed: int = 0) -> Observation:
         return make_tabletop_example(batch_size, seed)

@@ -45,11 +45,11 @@ from vlasteer.vla import VLAError
 from vlasteer.vla import VLAMetadata
 from vlasteer.vlas.openpi import protocol
 from vlasteer.vlas.openpi.adapters import ObservationAdapter
-from vlasteer.vlas.openpi.adapters import Request
-from vlasteer.vlas.openpi.adapters import batch_size_of
 from vlasteer.vlas.openpi.adapters import get_adapter
 from vlasteer.vlas.openpi.client_config import OpenPIClientConfig
 from vlasteer.vlas.openpi.connection import _Connection
+from vlasteer.vlas.openpi.request_parts import Request
+from vlasteer.vlas.openpi.request_parts import batch_size_of
 
 _PROBE_PROMPT = "do nothing"
 
