@@ -25,7 +25,7 @@ pytest.importorskip("transformers")
 
 from vlasteer.lfps.qwen3vl import Qwen3VLLFP
 from vlasteer.lfps.qwen3vl import Qwen3VLLFPConfig
-from vlasteer.lfps.qwen3vl import build_processor
+from vlasteer.lfps.qwen3vl_processor import build_processor
 from vlasteer.testing.tiny_qwen import make_tiny_qwen3vl
 
 TASKS = ("put the green cube in the blue basket", "close the microwave door")

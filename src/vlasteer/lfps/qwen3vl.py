@@ -47,6 +47,7 @@ from vlasteer.language_policy import write_manifest
 from vlasteer.lfp_io import check_inputs
 from vlasteer.lfp_io import clean_line
 from vlasteer.lfp_training import TrainsWithFit
+from vlasteer.lfps.qwen3vl_processor import build_processor
 
 BACKEND = "qwen3vl"
 ADAPTER_DIR = "adapter"
@@ -56,17 +57,6 @@ IGNORE = -100
 MODEL_TYPES = ("qwen3_vl", "qwen3_vl_moe")
 """Dense Qwen3-VL (2B/4B/8B/32B; tested on a tiny one) and the MoE variants (accepted, untested here)."""
 LORA_TARGETS = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
-
-# Qwen's ChatML layout, used only when a checkpoint ships no chat template of its own.
-FALLBACK_CHAT_TEMPLATE = (
-    "{% for message in messages %}<|im_start|>{{ message['role'] }}\n"
-    "{% if message['content'] is string %}{{ message['content'] }}{% else %}"
-    "{% for part in message['content'] %}"
-    "{% if part['type'] == 'image' %}<|vision_start|><|image_pad|><|vision_end|>"
-    "{% elif part['type'] == 'text' %}{{ part['text'] }}{% endif %}"
-    "{% endfor %}{% endif %}<|im_end|>\n{% endfor %}"
-    "{% if add_generation_prompt %}<|im_start|>assistant\n{% endif %}"
-)
 
 
 @dataclass(frozen=True)
@@ -135,71 +125,6 @@ def load_template(name_or_path: str) -> str:
     if "{task}" not in text:
         raise ConfigError(f"prompt template {path} has no {{task}} placeholder; add one where the task goes")
     return text
-
-
-def _image_only_processor_class():
-    from transformers.models.qwen3_vl.processing_qwen3_vl import Qwen3VLProcessor
-
-    class _ImageOnlyProcessor(Qwen3VLProcessor):
-        """Qwen3VLProcessor without a video processor (see the module docstring)."""
-
-        def __init__(self, image_processor=None, tokenizer=None, chat_template=None, **kwargs):
-            # ProcessorMixin reads the sub-processors from this signature, so None here is never checked
-            super().__init__(image_processor, tokenizer, None, chat_template=chat_template, **kwargs)
-
-    return _ImageOnlyProcessor
-
-
-def _load_chat_template(source: str, tokenizer: Any, local_files_only: bool) -> str:
-    if getattr(tokenizer, "chat_template", None):
-        return tokenizer.chat_template
-    from transformers.utils import cached_file
-
-    for name in ("chat_template.jinja", "chat_template.json"):
-        try:
-            file = cached_file(
-                source, name, local_files_only=local_files_only, _raise_exceptions_for_missing_entries=False
-            )
-        except OSError:
-            file = None
-        if file:
-            text = Path(file).read_text()
-            if name.endswith(".json"):
-                import json
-
-                text = json.loads(text)["chat_template"]
-            return text
-    return FALLBACK_CHAT_TEMPLATE
-
-
-def build_processor(
-    source: str,
-    *,
-    local_files_only: bool = False,
-    min_pixels: int | None = None,
-    max_pixels: int | None = None,
-):
-    """Qwen3-VL's processor from its parts, without torchvision: PIL image processor + tokenizer."""
-    from transformers import AutoImageProcessor
-    from transformers import AutoTokenizer
-
-    overrides: dict[str, Any] = {}
-    if min_pixels is not None or max_pixels is not None:
-        base = AutoImageProcessor.from_pretrained(source, backend="pil", local_files_only=local_files_only)
-        size = dict(base.size)
-        if min_pixels is not None:
-            size["shortest_edge"] = min_pixels
-        if max_pixels is not None:
-            size["longest_edge"] = max_pixels
-        overrides["size"] = size
-    image_processor = AutoImageProcessor.from_pretrained(
-        source, backend="pil", local_files_only=local_files_only, **overrides
-    )
-    tokenizer = AutoTokenizer.from_pretrained(source, local_files_only=local_files_only)
-    chat_template = _load_chat_template(source, tokenizer, local_files_only)
-    return _image_only_processor_class()(
-        image_processor=image_processor, tokenizer=tokenizer, chat_template=chat_template
-    )
 
 
 def _resolve_device_dtype(config: Qwen3VLLFPConfig) -> tuple[torch.device, torch.dtype]:

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from vlasteer.lfps.qwen3vl import FALLBACK_CHAT_TEMPLATE
+from vlasteer.lfps.qwen3vl_processor import FALLBACK_CHAT_TEMPLATE
 
 SPECIAL_TOKENS = (
     "<|endoftext|>",
