@@ -363,6 +363,11 @@ def test_summary_prints_every_claim_with_its_interval_preset_and_seed_block(tmp_
     assert f"claims: {sum(c.verdict == HELD for c in claims)} held" in out
     assert cli.main(["report", "--run", str(run), "--summary"]) == 0
     assert capsys.readouterr().out == out  # the same text every time: quotable verbatim
+    # another replicate of the same preset (a run seed, another block) is still that preset, and says which
+    replicate = dataclasses.replace(PRESETS["quick"], run=str(run), seed=2, seed_block="development")
+    write_json(run / "config.json", replicate)
+    assert cli.main(["report", "--run", str(run), "--summary"]) == 0
+    assert "preset: quick; seed block: development, run seed 2" in capsys.readouterr().out
 
 
 def test_report_and_summary_state_the_sealed_runs_of_this_code_s_lineage(tmp_path, capsys, monkeypatch):

@@ -15,8 +15,9 @@ from pathlib import Path
 from vlasteer.report.claims import VERDICTS
 from vlasteer.report.claims import Claim
 
-IGNORED = ("run", "progress", "executor", "workers", "device")
-"""Snapshot fields that say where and how a run ran, not what it measured: ignored when naming its preset."""
+IGNORED = ("run", "progress", "executor", "workers", "device", "seed", "seed_block")
+"""Snapshot fields that say where and how a run ran, or which replicate it is, not what it measured: ignored
+when naming its preset (the seed block, and a run seed other than 0, are stated beside the preset)."""
 
 
 def preset_of(run_dir: Path) -> str:
@@ -52,12 +53,15 @@ def preset_of(run_dir: Path) -> str:
 
 
 def seed_block_of(run_dir: Path) -> str:
-    """``seed_block`` of ``RUN/config.json``; a snapshot without one ran on the evaluation block."""
+    """``seed_block`` of ``RUN/config.json`` (a snapshot without one ran on the evaluation block), and its run
+    seed where that is not 0: ``development, run seed 2`` is another replicate of the same preset."""
     try:
         data = json.loads((run_dir / "config.json").read_text())
     except (OSError, ValueError):
         return "unknown (no readable config.json)"
-    return str(data.get("seed_block", "evaluation"))
+    block = str(data.get("seed_block", "evaluation"))
+    seed = data.get("seed", 0)
+    return block if not seed else f"{block}, run seed {seed}"
 
 
 def lineage_note() -> str:
