@@ -29,6 +29,8 @@ DEFAULT_ROWS = (
     "fit rule, seeds 14-25, vs three rounds=lfp_seeds_fit_target_look2_development.json:fit:r3",
     "a round the fitted LFP drives, vs the fit rule=lfp_seeds_fit_then_round_development.json:extra:fit",
     "the first view, vs three rounds=lfp_seeds_first_view_development.json:first:r3",
+    "the first view in the first convolution, vs three rounds=lfp_seeds_first_view_channels_development.json:chan:r3",
+    "the same, fresh seeds 15-21 (confirmation)=lfp_seeds_first_view_channels_fresh_development.json:chan:r3",
 )
 COLOURS = {"held": "#2ca02c", "contradicted": "#d62728", "not resolved": "#7f7f7f"}
 
